@@ -1,0 +1,46 @@
+"""Goal-conditioned environments in pure JAX (brax Env API), usable without pcljax.
+
+    import envs
+    env = envs.make("dc_motor", success_tolerance=0.025)
+    state = env.reset(jax.random.key(0))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from envs.base import GoalEnv, State
+from envs.dc_motor import DCMotor
+
+__all__ = ["GoalEnv", "State", "make", "register", "registered"]
+
+_REGISTRY: dict[str, Callable[..., GoalEnv]] = {}
+
+
+def register(name: str, factory: Callable[..., GoalEnv]) -> None:
+    """Make `factory(**overrides)` available as `make(name, **overrides)`."""
+    if name in _REGISTRY:
+        raise ValueError(f"environment {name!r} is already registered")
+    _REGISTRY[name] = factory
+
+
+def registered() -> list[str]:
+    """Names accepted by `make`, sorted."""
+    return sorted(_REGISTRY)
+
+
+def make(name: str, **overrides) -> GoalEnv:
+    """Build a registered environment; `overrides` are its constructor arguments."""
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown environment {name!r}; choose one of {', '.join(registered())}"
+        ) from None
+    try:
+        return factory(**overrides)
+    except TypeError as error:
+        raise ValueError(f"bad option for environment {name!r}: {error}") from None
+
+
+register("dc_motor", DCMotor)

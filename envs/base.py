@@ -1,0 +1,153 @@
+"""The goal-conditioned environment interface shared by every task.
+
+A `GoalEnv` is a brax `Env` (pure `reset`/`step` on an explicit `State`) plus what a
+goal curriculum needs: the goal space and its bounds, the map f(s) from observation to
+achieved goal, the success rule, the baseline uniform goal sampler and the fixed
+evaluation goal set. Subclasses only provide the physics (`_reset_physics`,
+`_physics_step`); the goal bookkeeping — reward, the "held for N steps" success rule,
+termination on success and truncation at the time limit — lives here once so every
+task follows the same rules.
+
+The goal lives in `state.info["goal"]`, never inside `state.obs`: an agent sees
+`concat(obs, goal)`, and a curriculum can replace the goal of a fresh state with
+`set_goal` after looking at its first observation.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+
+__all__ = ["GoalEnv", "State"]
+
+
+class GoalEnv(Env, abc.ABC):
+    """Base class of the goal-conditioned tasks; see the module docstring.
+
+    `state.info` holds: `goal` [goal_size], `steps` (int32, steps taken this episode),
+    `hold` (int32, consecutive steps within tolerance; 0 at reset, so the hold is
+    counted in steps taken), `success` and `truncation`
+    (float32 0/1 flags of the step that produced the state).
+    """
+
+    #: consecutive within-tolerance steps that count as success (1: reach once)
+    success_hold: int = 1
+
+    def __init__(
+        self,
+        goal_low: np.ndarray,
+        goal_high: np.ndarray,
+        success_tolerance: float,
+        episode_length: int,
+        eval_attempts: int = 4,
+    ):
+        goal_low = np.asarray(goal_low, np.float32)
+        goal_high = np.asarray(goal_high, np.float32)
+        if goal_low.shape != goal_high.shape or goal_low.ndim != 1:
+            raise ValueError("goal_low and goal_high must be 1-D arrays of one shape")
+        if not np.all(goal_low < goal_high):
+            raise ValueError("goal_low must be below goal_high in every dimension")
+        if not success_tolerance > 0:
+            raise ValueError(f"success_tolerance must be > 0, got {success_tolerance}")
+        if episode_length < self.success_hold:
+            raise ValueError(
+                f"episode_length ({episode_length}) is shorter than the success hold "
+                f"({self.success_hold} steps): no episode could ever succeed"
+            )
+        if eval_attempts < 1:
+            raise ValueError(f"eval_attempts must be >= 1, got {eval_attempts}")
+        self.goal_low = goal_low
+        self.goal_high = goal_high
+        self.success_tolerance = float(success_tolerance)
+        self.episode_length = int(episode_length)
+        self.eval_attempts = int(eval_attempts)
+
+    # ----------------------------------------------------------------- physics hooks
+    @abc.abstractmethod
+    def _reset_physics(self, rng: jax.Array) -> tuple[Any, jax.Array]:
+        """Sample an initial physics state; return (pipeline_state, observation)."""
+
+    @abc.abstractmethod
+    def _physics_step(
+        self, pipeline_state: Any, action: jax.Array, steps: jax.Array
+    ) -> tuple[Any, jax.Array]:
+        """Advance one env step; `steps` is the step count after this step."""
+
+    @abc.abstractmethod
+    def achieved_goal(self, obs: jax.Array) -> jax.Array:
+        """The paper's f(s): the goal an observation achieves (a row selection)."""
+
+    @abc.abstractmethod
+    def eval_goals(self) -> np.ndarray:
+        """The fixed evaluation goal set, shape [num_goals, goal_size]."""
+
+    # ------------------------------------------------------------------ goal space
+    @property
+    def goal_size(self) -> int:
+        return int(self.goal_low.shape[0])
+
+    @property
+    def backend(self) -> str:
+        return "jax"
+
+    def sample_goal(self, rng: jax.Array) -> jax.Array:
+        """The baseline curriculum's goal distribution (uniform over the goal space)."""
+        return jax.random.uniform(
+            rng, (self.goal_size,), minval=self.goal_low, maxval=self.goal_high
+        )
+
+    def goal_reached(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
+        """Whether an achieved goal is within tolerance of the goal (one step).
+
+        Max-norm by default (the DC motor's |w - g| < tol); the maze overrides it
+        with the Euclidean distance.
+        """
+        return jnp.max(jnp.abs(achieved - goal), axis=-1) < self.success_tolerance
+
+    # -------------------------------------------------------------------- brax API
+    def reset(self, rng: jax.Array) -> State:
+        """Initial state with a goal from the baseline sampler."""
+        rng_physics, rng_goal = jax.random.split(rng)
+        return self._initial_state(rng_physics, self.sample_goal(rng_goal))
+
+    def reset_with_goal(self, rng: jax.Array, goal: jax.Array) -> State:
+        """Initial state pursuing the given goal."""
+        return self._initial_state(rng, goal)
+
+    def set_goal(self, state: State, goal: jax.Array) -> State:
+        """Replace the goal of an episode's initial state (a curriculum's choice)."""
+        return state.replace(info={**state.info, "goal": jnp.asarray(goal, jnp.float32)})
+
+    def _initial_state(self, rng: jax.Array, goal: jax.Array) -> State:
+        pipeline_state, obs = self._reset_physics(rng)
+        zero = jnp.zeros((), jnp.float32)
+        info = {
+            "goal": jnp.asarray(goal, jnp.float32),
+            "steps": jnp.zeros((), jnp.int32),
+            "hold": jnp.zeros((), jnp.int32),
+            "success": zero,
+            "truncation": zero,
+        }
+        return State(pipeline_state, obs, zero, zero, {}, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One step: physics, then reward 1 on success, terminate on success,
+        truncate at `episode_length`."""
+        steps = state.info["steps"] + 1
+        pipeline_state, obs = self._physics_step(state.pipeline_state, action, steps)
+        goal = state.info["goal"]
+        within = self.goal_reached(self.achieved_goal(obs), goal)
+        hold = jnp.where(within, state.info["hold"] + 1, 0)
+        success = (hold >= self.success_hold).astype(jnp.float32)
+        truncation = jnp.where(success > 0, 0.0, (steps >= self.episode_length).astype(jnp.float32))
+        done = jnp.maximum(success, truncation)
+        info = {**state.info, "steps": steps, "hold": hold, "success": success,
+                "truncation": truncation}
+        return state.replace(
+            pipeline_state=pipeline_state, obs=obs, reward=success, done=done, info=info
+        )
