@@ -1,0 +1,294 @@
+"""A force-actuated ball in a maze, simulated with MJX, as a goal-conditioned task.
+
+The physics follow gymnasium-robotics' PointMaze (v3, its `point.xml` and `maze_v4.py`):
+a sphere of radius 0.1 and density 1000 on two slide joints x and y (damping 1,
+integrated implicitly by the Euler integrator), driven by two motors of gear 100 with
+controls in [-1, 1], zero gravity, timestep 0.01 s, one physics step per env step, and
+the joint velocity clipped to [-5, 5] after every step. gymnasium-robotics clips before
+each step instead; both give the same trajectory of positions, ours also keeps the
+observed velocity inside the clip range. Each wall cell is one box of half-size 0.5 s
+and half-height 0.2 s (s = `maze_size_scaling`) centred on its cell; cell (i, j) has its
+centre at x = (j + 0.5) s - W s / 2, y = L s / 2 - (i + 0.5) s (W columns, L rows).
+
+The model is built for speed under MJX, and the same model runs on native MuJoCo:
+
+- Only ball-wall contacts exist: walls have contype 0, the ball conaffinity 0, and there
+  is no floor (its contact Jacobian is zero for slide joints, so it only costs time).
+- Geom margin 0: MJX's sphere-box collision ignores the margin, so with a margin
+  native MuJoCo and MJX would rest at different distances from a wall.
+- The custom numeric `max_geom_pairs` lets MJX keep only the nearest wall boxes (by
+  bounding sphere) as contact candidates each step instead of one constraint row per
+  wall. Wall cells stay separate unit boxes: merged long walls have large bounding
+  spheres that crowd the wall actually being touched out of the nearest few.
+- One Newton iteration and one line-search iteration (frictionless contacts on a
+  2-DoF point mass make the problem nearly quadratic); the tests bound the error
+  against native MuJoCo with gymnasium-robotics' 20 iterations.
+
+Observation [x, y, vx, vy, 1 - steps / episode_length]; the achieved goal is (x, y);
+success when the Euclidean distance to the goal is <= `success_tolerance` (0.45, as in
+gymnasium-robotics' sparse reward). The base class adds the sparse reward, termination
+on success and truncation at `episode_length`.
+
+Starts: a reset cell drawn uniformly, its centre plus uniform noise of +-`position_noise`
+s on x and y, at rest. For mazes without "g"/"r"/"c" cells (the plain U, medium and
+large) every free cell is a reset and a goal cell, as in gymnasium-robotics, so the
+start cell is drawn uniformly from all free cells at each reset.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs.base import GoalEnv, State
+from envs.maze_layouts import LAYOUTS, Cells, Layout, parse_layout
+
+__all__ = ["BALL_RADIUS", "DEFAULT_EPISODE_LENGTH", "PointMaze", "build_mjcf", "cell_to_xy"]
+
+BALL_RADIUS = 0.1
+#: velocity clip of gymnasium-robotics' PointEnv, m/s on each axis
+VELOCITY_LIMIT = 5.0
+#: wall half-height as a fraction of `maze_size_scaling` (gymnasium's maze_height / 2)
+WALL_HALF_HEIGHT = 0.2
+#: goal samples drawn per `sample_goal` call, the first one away from the start is kept
+GOAL_TRIES = 8
+
+#: episode lengths: gymnasium-robotics' `max_episode_steps` for its mazes, the paper's
+#: 600 for its own two (and for custom layouts)
+DEFAULT_EPISODE_LENGTH = {
+    "u": 300,
+    "u_diverse_g": 300,
+    "medium": 600,
+    "medium_diverse_g": 600,
+    "large": 800,
+    "large_diverse_g": 800,
+    "bidirectional": 600,
+    "square21": 600,
+}
+CUSTOM_EPISODE_LENGTH = 600
+
+
+def cell_to_xy(cells: np.ndarray, rows: int, cols: int, scaling: float = 1.0) -> np.ndarray:
+    """Centres (x, y) of cells given as (row, col) index pairs, shape [..., 2]."""
+    cells = np.asarray(cells, np.float64)
+    x = (cells[..., 1] + 0.5) * scaling - cols * scaling / 2
+    y = rows * scaling / 2 - (cells[..., 0] + 0.5) * scaling
+    return np.stack([x, y], axis=-1)
+
+
+def build_mjcf(
+    layout: Layout,
+    maze_size_scaling: float = 1.0,
+    solver_iterations: int = 1,
+    ls_iterations: int = 1,
+    max_geom_pairs: int | None = 4,
+) -> str:
+    """The MJCF of a ball in the given maze, one box per wall cell (see module doc)."""
+    cells = parse_layout(layout)
+    rows, cols = len(layout), len(layout[0])
+    s = maze_size_scaling
+    centres = cell_to_xy(cells.walls, rows, cols, s)
+    walls = "\n".join(
+        f'    <geom name="block_{i}_{j}" type="box" pos="{x:.6g} {y:.6g} {WALL_HALF_HEIGHT * s:.6g}"'
+        f' size="{0.5 * s:.6g} {0.5 * s:.6g} {WALL_HALF_HEIGHT * s:.6g}"'
+        ' contype="0" conaffinity="1" rgba="0.7 0.5 0.3 1"/>'
+        for (i, j), (x, y) in zip(cells.walls, centres, strict=True)
+    )
+    custom = (
+        ""
+        if max_geom_pairs is None
+        else f'  <custom><numeric name="max_geom_pairs" data="{max_geom_pairs}"/></custom>\n'
+    )
+    return f"""<mujoco model="point_maze">
+  <compiler inertiafromgeom="true" angle="radian"/>
+  <option timestep="0.01" gravity="0 0 0" integrator="Euler" iterations="{solver_iterations}"
+          ls_iterations="{ls_iterations}"/>
+{custom}  <default>
+    <joint damping="1" limited="false"/>
+    <geom friction=".5 .1 .1" density="1000" margin="0" condim="1"/>
+  </default>
+  <worldbody>
+{walls}
+    <body name="particle">
+      <geom name="particle_geom" type="sphere" size="{BALL_RADIUS}" contype="1"
+            conaffinity="0" rgba="0.3 0.6 0.3 1"/>
+      <joint name="ball_x" type="slide" axis="1 0 0"/>
+      <joint name="ball_y" type="slide" axis="0 1 0"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="ball_x" ctrlrange="-1 1" ctrllimited="true" gear="100"/>
+    <motor joint="ball_y" ctrlrange="-1 1" ctrllimited="true" gear="100"/>
+  </actuator>
+</mujoco>
+"""
+
+
+class PointMaze(GoalEnv):
+    """Goal-conditioned MJX point maze (see the module docstring).
+
+    `maze` is a registered layout name (`envs.maze_layouts.LAYOUTS`) or a layout itself.
+    `pipeline_state` is the `mjx.Data` of the episode.
+    """
+
+    def __init__(
+        self,
+        maze: str | Layout = "u",
+        episode_length: int | None = None,
+        success_tolerance: float = 0.45,
+        eval_attempts: int = 4,
+        position_noise: float = 0.25,
+        maze_size_scaling: float = 1.0,
+        solver_iterations: int = 1,
+        ls_iterations: int = 1,
+        max_geom_pairs: int | None = 4,
+    ):
+        if isinstance(maze, str):
+            if maze not in LAYOUTS:
+                raise ValueError(f"unknown maze {maze!r}; choose one of {', '.join(LAYOUTS)}")
+            self.maze_name = maze
+            layout = LAYOUTS[maze]
+            default_length = DEFAULT_EPISODE_LENGTH[maze]
+        else:
+            self.maze_name = "custom"
+            layout = [list(row) for row in maze]
+            default_length = CUSTOM_EPISODE_LENGTH
+        if not maze_size_scaling > 2 * BALL_RADIUS:
+            raise ValueError(
+                f"maze_size_scaling must exceed the ball diameter {2 * BALL_RADIUS}, "
+                f"got {maze_size_scaling}"
+            )
+        max_noise = 0.5 - BALL_RADIUS / maze_size_scaling
+        if not 0 <= position_noise <= max_noise:
+            raise ValueError(
+                f"position_noise must be in [0, {max_noise:.3g}] so that a start never "
+                f"touches a wall, got {position_noise}"
+            )
+        if solver_iterations < 1 or ls_iterations < 1:
+            raise ValueError(
+                f"solver_iterations and ls_iterations must be >= 1, got "
+                f"{solver_iterations} and {ls_iterations}"
+            )
+        if max_geom_pairs is not None and max_geom_pairs < 1:
+            raise ValueError(f"max_geom_pairs must be >= 1 or None, got {max_geom_pairs}")
+        if episode_length is None:
+            episode_length = default_length
+        cells = parse_layout(layout)
+        self.layout: Layout = layout
+        self.cells: Cells = cells
+        self.rows, self.cols = len(layout), len(layout[0])
+        self.maze_size_scaling = float(maze_size_scaling)
+        self.position_noise = float(position_noise)
+        s = self.maze_size_scaling
+        free_xy = self.cell_to_xy(cells.free)
+        super().__init__(
+            goal_low=free_xy.min(axis=0) - 0.5 * s,
+            goal_high=free_xy.max(axis=0) + 0.5 * s,
+            success_tolerance=success_tolerance,
+            episode_length=episode_length,
+            eval_attempts=eval_attempts,
+        )
+        self.goal_centres = self.cell_to_xy(cells.goals).astype(np.float32)
+        self.reset_centres = self.cell_to_xy(cells.resets).astype(np.float32)
+        goal_set = {tuple(c) for c in cells.goals.tolist()}
+        start_only = [tuple(c) for c in cells.resets.tolist() if tuple(c) not in goal_set]
+        #: fixed start cells that a goal must keep away from when no start is given
+        self.start_only_centres = self.cell_to_xy(np.asarray(start_only).reshape(-1, 2))
+
+        self.xml = build_mjcf(layout, s, solver_iterations, ls_iterations, max_geom_pairs)
+        self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self._data0 = mjx.make_data(self.mjx_model)
+
+    # ----------------------------------------------------------------- geometry
+    def cell_to_xy(self, cells: np.ndarray) -> np.ndarray:
+        """Centres (x, y) of (row, col) cells of this maze."""
+        return cell_to_xy(cells, self.rows, self.cols, self.maze_size_scaling)
+
+    def cell_centre(self, xy: jax.Array) -> jax.Array:
+        """Centres of the cells containing points (x, y), shape [..., 2]."""
+        s = self.maze_size_scaling
+        half = jnp.asarray([self.cols * s / 2, -self.rows * s / 2], jnp.float32)
+        sign = jnp.asarray([1.0, -1.0], jnp.float32)
+        # cell index along each axis, counted from the map's left / top edge
+        index = jnp.floor(sign * (xy + half) / s)
+        return sign * (index + 0.5) * s - half
+
+    # ------------------------------------------------------------------- spaces
+    @property
+    def observation_size(self) -> int:
+        return 5
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    def achieved_goal(self, obs: jax.Array) -> jax.Array:
+        return obs[..., :2]
+
+    def eval_goals(self) -> np.ndarray:
+        """The goal cells' centres, no noise, shape [num_goal_cells, 2]."""
+        return self.goal_centres.copy()
+
+    def goal_reached(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
+        """Euclidean distance <= tolerance (gymnasium-robotics' rule)."""
+        return jnp.linalg.norm(achieved - goal, axis=-1) <= self.success_tolerance
+
+    # ------------------------------------------------------------------- sampling
+    def _noise(self, rng: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+        scale = self.position_noise * self.maze_size_scaling
+        return jax.random.uniform(rng, shape, jnp.float32, -scale, scale)
+
+    def sample_start(self, rng: jax.Array) -> jax.Array:
+        """A start position: a uniform reset cell's centre plus the position noise."""
+        rng_cell, rng_noise = jax.random.split(rng)
+        cell = jax.random.randint(rng_cell, (), 0, len(self.reset_centres))
+        return jnp.asarray(self.reset_centres)[cell] + self._noise(rng_noise, (2,))
+
+    def sample_goal(self, rng: jax.Array, start: jax.Array | None = None) -> jax.Array:
+        """The uniform baseline: a uniform goal cell, a uniform point in it (+-0.5 s).
+
+        Points within 0.5 s of the start's cell centre (of `start`, else of every fixed
+        start cell that is no goal cell) are rejected, as gymnasium-robotics keeps the
+        start and the goal apart: `GOAL_TRIES` samples are drawn and the first one that
+        is far enough is kept (all too close, which has probability below 1e-7 for the
+        registered mazes: the first).
+        """
+        s = self.maze_size_scaling
+        rng_cell, rng_offset = jax.random.split(rng)
+        cells = jax.random.randint(rng_cell, (GOAL_TRIES,), 0, len(self.goal_centres))
+        offsets = jax.random.uniform(rng_offset, (GOAL_TRIES, 2), jnp.float32, -0.5 * s, 0.5 * s)
+        goals = jnp.asarray(self.goal_centres)[cells] + offsets
+        if start is None:
+            avoid = jnp.asarray(self.start_only_centres, jnp.float32)
+        else:
+            avoid = self.cell_centre(jnp.asarray(start, jnp.float32))[None]
+        if avoid.shape[0] == 0:
+            return goals[0]
+        dist = jnp.linalg.norm(goals[:, None, :] - avoid[None, :, :], axis=-1).min(axis=1)
+        return goals[jnp.argmax(dist > 0.5 * s)]
+
+    # -------------------------------------------------------------------- physics
+    def _observe(self, data: mjx.Data, steps: jax.Array) -> jax.Array:
+        remaining = 1.0 - steps.astype(jnp.float32) / self.episode_length
+        return jnp.concatenate([data.qpos, data.qvel, remaining[None]]).astype(jnp.float32)
+
+    def _reset_physics(self, rng: jax.Array) -> tuple[mjx.Data, jax.Array]:
+        data = self._data0.replace(qpos=self.sample_start(rng))
+        return data, self._observe(data, jnp.zeros((), jnp.int32))
+
+    def _physics_step(
+        self, data: mjx.Data, action: jax.Array, steps: jax.Array
+    ) -> tuple[mjx.Data, jax.Array]:
+        data = mjx.step(self.mjx_model, data.replace(ctrl=jnp.clip(action, -1.0, 1.0)))
+        data = data.replace(qvel=jnp.clip(data.qvel, -VELOCITY_LIMIT, VELOCITY_LIMIT))
+        return data, self._observe(data, steps)
+
+    def reset(self, rng: jax.Array) -> State:
+        """Initial state with a baseline goal kept away from this episode's start cell."""
+        rng_physics, rng_goal = jax.random.split(rng)
+        goal = self.sample_goal(rng_goal, start=self.sample_start(rng_physics))
+        return self._initial_state(rng_physics, goal)

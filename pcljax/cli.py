@@ -1,0 +1,67 @@
+"""`pcljax` command line: `pcljax train ...`.
+
+Every refusal is one line on stderr and exit status 2, with nothing written.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Goal-conditioned RL with probabilistic curriculum learning, in JAX.")
+
+
+def fail(message: str) -> None:
+    typer.echo(f"pcljax: error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+@app.callback()
+def _root() -> None:
+    """Goal-conditioned RL with probabilistic curriculum learning, in JAX."""
+
+
+@app.command()
+def train(
+    env: Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")] = None,
+    curriculum: Annotated[str | None, typer.Option(help="uniform or pcl.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Env steps per run.")] = None,
+    seeds: Annotated[int | None, typer.Option(help="Runs with seeds seed..seed+K-1.")] = None,
+    seed: Annotated[int | None, typer.Option(help="First seed.")] = None,
+    num_envs: Annotated[int | None, typer.Option(help="Parallel envs per run.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Run folder (default runs/<env>-<curriculum>-<time>).")] = None,  # noqa: E501
+    config: Annotated[Path | None, typer.Option(help="TOML or JSON config file.")] = None,
+    overrides: Annotated[list[str] | None, typer.Option(
+        "--set", help="Override any config field: --set sac.learning_rate=1e-3 (repeatable).")
+    ] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace a non-empty run folder.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+) -> None:
+    """Train K runs of SAC with a goal curriculum; write config, metrics and checkpoint."""
+    import time
+
+    from pcljax import io
+    from pcljax.config import ConfigError, resolve
+    from pcljax.runner import run
+
+    try:
+        cfg = resolve(config, overrides, env=env, curriculum=curriculum, steps=steps,
+                      seeds=seeds, seed=seed, num_envs=num_envs)
+        if out is None:
+            out = Path("runs") / f"{cfg.env.replace('/', '-')}-{cfg.curriculum}-" \
+                f"{time.strftime('%Y%m%d-%H%M%S')}"
+        io.prepare_run_dir(out, overwrite)
+        from pcljax.trainer import make_train
+        make_train(cfg)  # refuse an unknown env/curriculum or bad option before writing
+    except (ConfigError, io.RunDirError, ValueError) as error:
+        fail(str(error))
+    run(cfg, out, overwrite=overwrite, progress=progress)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    sys.exit(app())

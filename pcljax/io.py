@@ -1,0 +1,94 @@
+"""Host-side run folders: resolved config, metrics log, checkpoints.
+
+A run folder is never silently overwritten: `prepare_run_dir` refuses an existing
+non-empty folder unless asked to replace it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import flax.serialization
+import jax
+import numpy as np
+
+from pcljax.config import TrainConfig, to_dict
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINT_FILE = "checkpoint.msgpack"
+
+
+class RunDirError(ValueError):
+    """A run folder that cannot be used as asked."""
+
+
+def prepare_run_dir(path: str | Path, overwrite: bool = False) -> Path:
+    """Check that `path` may receive a new run (call before writing anything)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise RunDirError(f"run folder {path} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise RunDirError(f"run folder {path} is not empty (pass --overwrite to replace it)")
+    return path
+
+
+def create_run_dir(path: Path, config: TrainConfig, overwrite: bool = False) -> None:
+    """Create the folder (emptying it if `overwrite`) and write the resolved config."""
+    if overwrite and path.is_dir():
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / CONFIG_FILE).write_text(json.dumps(to_dict(config), indent=2) + "\n")
+
+
+def to_jsonable(value: Any) -> Any:
+    """Arrays to (nested) lists of Python floats; NaN becomes None."""
+    array = np.asarray(value)
+    if array.dtype == bool:
+        return array.tolist()
+    array = array.astype(float)
+    return np.where(np.isfinite(array), array, None).tolist() if array.ndim else (
+        float(array) if np.isfinite(array) else None)
+
+
+def append_metrics(path: Path, record: dict) -> None:
+    with open(path / METRICS_FILE, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def read_metrics(path: str | Path) -> list[dict]:
+    with open(Path(path) / METRICS_FILE) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _unkey(tree: Any) -> Any:
+    """Typed PRNG keys as their raw uint32 data (serialisable)."""
+    def convert(leaf):
+        if isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            return jax.random.key_data(leaf)
+        return leaf
+
+    return jax.tree.map(convert, tree)
+
+
+def save_checkpoint(path: Path, state: Any) -> None:
+    """Write the full training state (atomically: temp file, then rename)."""
+    data = flax.serialization.to_bytes(jax.device_get(_unkey(state)))
+    tmp = path / (CHECKPOINT_FILE + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path / CHECKPOINT_FILE)
+
+
+def load_checkpoint(path: Path, template: Any) -> Any:
+    """Restore a state saved by `save_checkpoint` into the structure of `template`."""
+    raw = flax.serialization.from_bytes(_unkey(template), (path / CHECKPOINT_FILE).read_bytes())
+
+    def rekey(t, r):
+        if isinstance(t, jax.Array) and jax.dtypes.issubdtype(t.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(r)
+        return r
+
+    return jax.tree.map(rekey, template, raw)

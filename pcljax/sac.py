@@ -1,0 +1,227 @@
+"""Goal-conditioned soft actor-critic (Haarnoja et al. 2018), jitted end to end.
+
+The agent sees `concat(obs, goal)`. Actor: tanh-squashed diagonal Gaussian (distrax).
+Critic: twin Q networks evaluated as one vmapped ensemble, Polyak-averaged targets.
+Temperature: learned towards target entropy -|A| by default, or fixed.
+
+Numeric hyperparameters (learning rate, gamma, tau) arrive as traced values in `hp`, so
+a batch of runs that differ in them is one compiled program. The optimiser is optax's
+Adam moment estimator; the (traced) learning rate scales its output here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+class MLP(nn.Module):
+    """Dense -> ReLU blocks."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return x
+
+
+class Actor(nn.Module):
+    """Mean and log-std of the pre-squash Gaussian."""
+
+    hidden: Sequence[int]
+    action_size: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = MLP(self.hidden)(x)
+        mean = nn.Dense(self.action_size)(x)
+        log_std = jnp.clip(nn.Dense(self.action_size)(x), LOG_STD_MIN, LOG_STD_MAX)
+        return mean, log_std
+
+
+class QNetwork(nn.Module):
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x: jax.Array, action: jax.Array) -> jax.Array:
+        x = MLP(self.hidden)(jnp.concatenate([x, action], axis=-1))
+        return nn.Dense(1)(x)[..., 0]
+
+
+class TwinCritic(nn.Module):
+    """Two independent Q networks as one ensemble: output shape [2, batch]."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x: jax.Array, action: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(
+            QNetwork,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=2,
+        )
+        return ensemble(self.hidden)(x, action)
+
+
+def policy_distribution(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
+    """tanh(N(mean, exp(log_std))) with an exact log-density (distrax's Tanh bijector)."""
+    base = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
+    return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
+
+
+class SACState(NamedTuple):
+    actor_params: dict
+    critic_params: dict
+    target_critic_params: dict
+    log_alpha: jax.Array
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    alpha_opt: optax.OptState
+    updates: jax.Array
+
+
+class SAC:
+    """Networks, losses and the fused update of goal-conditioned SAC.
+
+    Static configuration (layer sizes, whether the temperature learns) is fixed at
+    construction; numeric hyperparameters come in `hp` at call time:
+    `learning_rate`, `gamma`, `tau`, `init_temperature`.
+    """
+
+    def __init__(
+        self,
+        obs_size: int,
+        goal_size: int,
+        action_size: int,
+        hidden: Sequence[int] = (256, 256),
+        learn_temperature: bool = True,
+        target_entropy: float | None = None,
+    ):
+        self.input_size = obs_size + goal_size
+        self.action_size = action_size
+        self.actor = Actor(tuple(hidden), action_size)
+        self.critic = TwinCritic(tuple(hidden))
+        self.learn_temperature = learn_temperature
+        self.target_entropy = -float(action_size) if target_entropy is None else target_entropy
+        self.optimizer = optax.scale_by_adam()
+
+    # ------------------------------------------------------------------ init / act
+    def init(self, key: jax.Array, hp: dict) -> SACState:
+        actor_key, critic_key = jax.random.split(key)
+        x = jnp.zeros((1, self.input_size))
+        a = jnp.zeros((1, self.action_size))
+        actor_params = self.actor.init(actor_key, x)
+        critic_params = self.critic.init(critic_key, x, a)
+        log_alpha = jnp.log(jnp.asarray(hp["init_temperature"], jnp.float32))
+        return SACState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=critic_params,
+            log_alpha=log_alpha,
+            actor_opt=self.optimizer.init(actor_params),
+            critic_opt=self.optimizer.init(critic_params),
+            alpha_opt=self.optimizer.init(log_alpha),
+            updates=jnp.zeros((), jnp.int32),
+        )
+
+    def sample_action(
+        self, actor_params: dict, x: jax.Array, key: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """A stochastic action in [-1, 1] and its log-probability."""
+        mean, log_std = self.actor.apply(actor_params, x)
+        return policy_distribution(mean, log_std).sample_and_log_prob(seed=key)
+
+    def deterministic_action(self, actor_params: dict, x: jax.Array) -> jax.Array:
+        """tanh(mean): the action used for evaluation and goal scoring."""
+        mean, _ = self.actor.apply(actor_params, x)
+        return jnp.tanh(mean)
+
+    # ---------------------------------------------------------------------- losses
+    def critic_loss(
+        self, critic_params: dict, state: SACState, batch: dict, key: jax.Array, hp: dict
+    ) -> tuple[jax.Array, dict]:
+        """0.5 * sum_i mean (Q_i(s, a) - y)^2 with the soft Bellman target
+        y = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s'))."""
+        next_action, next_log_prob = self.sample_action(state.actor_params, batch["next_x"], key)
+        next_q = self.critic.apply(state.target_critic_params, batch["next_x"], next_action)
+        alpha = jnp.exp(state.log_alpha)
+        soft_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
+        target = batch["reward"] + hp["gamma"] * (1.0 - batch["terminal"]) * soft_value
+        target = jax.lax.stop_gradient(target)
+        q = self.critic.apply(critic_params, batch["x"], batch["action"])
+        loss = 0.5 * jnp.sum(jnp.mean((q - target) ** 2, axis=1))
+        return loss, {"critic_loss": loss, "q_mean": jnp.mean(q)}
+
+    def actor_loss(
+        self, actor_params: dict, critic_params: dict, log_alpha: jax.Array, x: jax.Array,
+        key: jax.Array,
+    ) -> tuple[jax.Array, jax.Array]:
+        """mean(alpha log pi(a|s) - min_i Q_i(s, a)), a ~ pi; also returns log pi."""
+        action, log_prob = self.sample_action(actor_params, x, key)
+        q = jnp.min(self.critic.apply(critic_params, x, action), axis=0)
+        loss = jnp.mean(jnp.exp(log_alpha) * log_prob - q)
+        return loss, log_prob
+
+    def temperature_loss(self, log_alpha: jax.Array, log_prob: jax.Array) -> jax.Array:
+        """-mean(log_alpha * (log pi + target_entropy)), log pi held fixed."""
+        return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + self.target_entropy))
+
+    # ---------------------------------------------------------------------- update
+    def _apply(self, grads, opt_state, params, learning_rate):
+        updates, opt_state = self.optimizer.update(grads, opt_state, params)
+        params = jax.tree.map(lambda p, u: p - learning_rate * u, params, updates)
+        return params, opt_state
+
+    def update(self, state: SACState, batch: dict, key: jax.Array, hp: dict) -> tuple[SACState, dict]:
+        """One gradient step on critic, actor and temperature, then the Polyak target.
+
+        `batch`: x = obs ++ goal, action, reward, next_x, terminal (1 on success: no
+        bootstrap; a time-limit truncation bootstraps).
+        """
+        critic_key, actor_key = jax.random.split(key)
+        lr = hp["learning_rate"]
+        (_, critic_info), critic_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(
+            state.critic_params, state, batch, critic_key, hp
+        )
+        critic_params, critic_opt = self._apply(
+            critic_grads, state.critic_opt, state.critic_params, lr
+        )
+        (actor_loss, log_prob), actor_grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
+            state.actor_params, critic_params, state.log_alpha, batch["x"], actor_key
+        )
+        actor_params, actor_opt = self._apply(actor_grads, state.actor_opt, state.actor_params, lr)
+        log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
+        if self.learn_temperature:
+            alpha_grad = jax.grad(self.temperature_loss)(state.log_alpha, log_prob)
+            log_alpha, alpha_opt = self._apply(alpha_grad, state.alpha_opt, state.log_alpha, lr)
+        target = optax.incremental_update(critic_params, state.target_critic_params, hp["tau"])
+        new_state = SACState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=target,
+            log_alpha=log_alpha,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            alpha_opt=alpha_opt,
+            updates=state.updates + 1,
+        )
+        metrics = {
+            **critic_info,
+            "actor_loss": actor_loss,
+            "entropy": -jnp.mean(log_prob),
+            "temperature": jnp.exp(log_alpha),
+        }
+        return new_state, metrics

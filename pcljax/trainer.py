@@ -1,0 +1,369 @@
+"""The training program: act, step envs, store, update SAC, train the curriculum's
+model, pick new goals, evaluate coverage — all inside one `lax.scan`.
+
+`make_train(config)` returns a `Trainer` whose functions are pure and carry an explicit
+*run axis* of length K (seeds, or runs that differ in traced hyperparameters `hp`):
+
+    trainer = make_train(config)
+    state = trainer.init(keys[K], hp[K])                  # K independent runs
+    state, metrics = trainer.chunk(state, hp, iterations) # `iterations` loop steps, then eval
+    state, metrics = trainer.train(keys, hp)              # the whole run, one scan
+
+Per-run work is `jax.vmap`-ed inside; work that is rare — goal proposal at episode
+boundaries, SAC and model updates on their schedules — sits under a `lax.cond` whose
+predicate is reduced over the run axis, so it is a real branch (not a select) even
+with many runs in one program. One loop iteration advances every parallel env of every
+run by one step; step counts in the config are env steps per run (over its envs).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from envs.base import GoalEnv, State
+from pcljax import replay as rb
+from pcljax.config import ConfigError, TrainConfig, hyperparameters
+from pcljax.curriculum import Curriculum, UniformCurriculum
+from pcljax.evaluate import make_evaluate
+from pcljax.sac import SAC, SACState
+
+CURRICULA: dict[str, Callable[[GoalEnv, TrainConfig], Curriculum]] = {
+    "uniform": lambda env, config: UniformCurriculum(env),
+}
+
+
+class RunState(NamedTuple):
+    """State of one run (leaves carry a leading run axis inside a `TrainState`)."""
+
+    env_state: State  # [E]
+    sac: SACState
+    replay: rb.ReplayState
+    curriculum: Any
+    key: jax.Array
+    episode_return: jax.Array  # [E]
+
+
+class TrainState(NamedTuple):
+    runs: RunState  # leading axis K
+    #: env steps taken per run so far (the same for every run)
+    env_steps: jax.Array
+
+
+def schedule(every: int, num_envs: int, what: str) -> tuple[int, int]:
+    """(loop iterations between calls, repeats per call) for "once every `every` env
+    steps" when each iteration takes `num_envs` env steps."""
+    if every % num_envs == 0:
+        return every // num_envs, 1
+    if num_envs % every == 0:
+        return 1, num_envs // every
+    raise ConfigError(
+        f"{what} ({every}) and num_envs ({num_envs}) must divide one another"
+    )
+
+
+def make_curriculum(config: TrainConfig, env: GoalEnv) -> Curriculum:
+    try:
+        factory = CURRICULA[config.curriculum]
+    except KeyError:
+        raise ConfigError(
+            f"unknown curriculum {config.curriculum!r}; choose one of {', '.join(CURRICULA)}"
+        ) from None
+    return factory(env, config)
+
+
+def where_tree(mask: jax.Array, new: Any, old: Any) -> Any:
+    """Per-env select of two pytrees with a leading env axis."""
+
+    def select(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim)), a, b)
+
+    return jax.tree.map(select, new, old)
+
+
+def stack_hyperparameters(config: TrainConfig, runs: int | None = None) -> dict:
+    """The config's traced hyperparameters broadcast to `runs` (default: seeds) runs."""
+    runs = config.seeds if runs is None else runs
+    return jax.tree.map(lambda v: jnp.full((runs,), v), hyperparameters(config))
+
+
+class Trainer:
+    """Compiled-program builder for one static configuration (see module docstring)."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.env = envs.make(config.env, **config.env_options)
+        env, sac_cfg = self.env, config.sac
+        E = config.num_envs
+        if config.eval_every % E:
+            raise ConfigError(f"eval_every ({config.eval_every}) must be a multiple of "
+                              f"num_envs ({E})")
+        self.capacity_per_env = config.replay.capacity // E
+        if self.capacity_per_env < env.episode_length:
+            raise ConfigError(
+                f"replay.capacity ({config.replay.capacity}) holds less than one episode "
+                f"({env.episode_length} steps) per env"
+            )
+        self.obs_size = int(env.observation_size)
+        self.sac = SAC(self.obs_size, env.goal_size, env.action_size, sac_cfg.hidden,
+                       sac_cfg.learn_temperature, sac_cfg.target_entropy)
+        self.curriculum = make_curriculum(config, env)
+        self.train_period, self.updates_per_call = schedule(
+            sac_cfg.train_every, E, "sac.train_every")
+        self.updates_per_call *= sac_cfg.gradient_steps
+        self.learn_period = None
+        if self.curriculum.learn_every is not None:
+            self.learn_period, self.learns_per_call = schedule(
+                self.curriculum.learn_every, E, "curriculum learn_every")
+        # learning starts after the random warm-up, once a batch can be drawn
+        self.learning_starts = max(sac_cfg.warmup_steps, sac_cfg.batch_size)
+        self.iterations_per_eval = config.eval_every // E
+        self.evaluate = make_evaluate(env, self.sac.deterministic_action)
+        self.use_her = config.replay.her_ratio > 0
+
+    # ------------------------------------------------------------------- pieces
+    def policy(self, actor_params: dict) -> Callable[[jax.Array, jax.Array], jax.Array]:
+        """The deterministic goal-conditioned policy a curriculum scores goals with."""
+        return lambda obs, goals: self.sac.deterministic_action(
+            actor_params, jnp.concatenate([obs, goals], axis=-1))
+
+    def _choose_goals(self, curriculum: Any, key: jax.Array, s0: jax.Array,
+                      mask: jax.Array, actor_params: dict, hp: dict):
+        """Sequentially (in env order) propose a goal for every masked env."""
+        policy = self.policy(actor_params)
+        template = self.curriculum.diagnostics_template()
+
+        def per_env(cur, inputs):
+            needed, key, obs = inputs
+
+            def choose(cur):
+                return self.curriculum.propose(cur, key, obs, policy, hp)
+
+            def keep(cur):
+                return cur, jnp.zeros(self.env.goal_size, jnp.float32), template
+
+            cur, goal, info = jax.lax.cond(needed, choose, keep, cur)
+            return cur, (goal, info)
+
+        keys = jax.random.split(key, mask.shape[0])
+        return jax.lax.scan(per_env, curriculum, (mask, keys, s0))
+
+    def _record_outcomes(self, curriculum: Any, success: jax.Array, mask: jax.Array,
+                         hp: dict) -> Any:
+        def per_env(cur, inputs):
+            done, succeeded = inputs
+            updated = self.curriculum.update(cur, succeeded, hp)
+            return jax.tree.map(lambda a, b: jnp.where(done, a, b), updated, cur), None
+
+        return jax.lax.scan(per_env, curriculum, (mask, success))[0]
+
+    def _sac_batch(self, replay: rb.ReplayState, key: jax.Array, hp: dict) -> dict:
+        """A SAC minibatch; with HER, a `her_ratio` share gets future achieved goals and
+        recomputed reward/terminal (the env's success rule incl. its hold)."""
+        env = self.env
+        index_key, future_key, relabel_key = jax.random.split(key, 3)
+        index = rb.sample_indices(replay, index_key, self.config.sac.batch_size)
+        batch = rb.gather(replay, index)
+        goal, reward, terminal = batch["goal"], batch["reward"], batch["terminal"]
+        if self.use_her:
+            future = rb.future_index(replay, index, future_key)
+            future_goal = env.achieved_goal(replay.next_obs[future.slot, future.env])
+            reached = jnp.ones(goal.shape[0], bool)
+            for lag in range(env.success_hold):
+                earlier, valid = rb.previous_index(replay, index, lag)
+                achieved = env.achieved_goal(replay.next_obs[earlier.slot, earlier.env])
+                reached = reached & valid & env.goal_reached(achieved, future_goal)
+            relabel = jax.random.uniform(relabel_key, reward.shape) < hp["her_ratio"]
+            goal = jnp.where(relabel[:, None], future_goal, goal)
+            reward = jnp.where(relabel, reached.astype(jnp.float32), reward)
+            terminal = jnp.where(relabel, reached.astype(jnp.float32), terminal)
+        return {
+            "x": jnp.concatenate([batch["obs"], goal], axis=-1),
+            "action": batch["action"],
+            "reward": reward,
+            "next_x": jnp.concatenate([batch["next_obs"], goal], axis=-1),
+            "terminal": terminal,
+        }
+
+    def _train_sac(self, run: RunState, key: jax.Array, hp: dict) -> tuple[SACState, dict]:
+        def one(sac_state, key):
+            batch_key, update_key = jax.random.split(key)
+            batch = self._sac_batch(run.replay, batch_key, hp)
+            return self.sac.update(sac_state, batch, update_key, hp)
+
+        sac_state, metrics = jax.lax.scan(
+            one, run.sac, jax.random.split(key, self.updates_per_call))
+        return sac_state, jax.tree.map(jnp.mean, metrics)
+
+    def _learn_curriculum(self, run: RunState, key: jax.Array, hp: dict):
+        def one(cur, key):
+            return self.curriculum.learn(cur, key, run.replay, hp)
+
+        cur, metrics = jax.lax.scan(one, run.curriculum,
+                                    jax.random.split(key, self.learns_per_call))
+        return cur, jax.tree.map(jnp.mean, metrics)
+
+    # --------------------------------------------------------------------- init
+    def _init_run(self, key: jax.Array, hp: dict) -> RunState:
+        E = self.config.num_envs
+        sac_key, cur_key, reset_key, goal_key, key = jax.random.split(key, 5)
+        sac_state = self.sac.init(sac_key, hp)
+        curriculum = self.curriculum.init(cur_key, hp)
+        env_state = jax.vmap(self.env.reset)(jax.random.split(reset_key, E))
+        curriculum, (goals, _) = self._choose_goals(
+            curriculum, goal_key, env_state.obs, jnp.ones(E, bool), sac_state.actor_params, hp)
+        env_state = jax.vmap(self.env.set_goal)(env_state, goals)
+        replay = rb.init(self.capacity_per_env, E, self.obs_size, self.env.action_size,
+                         self.env.goal_size)
+        return RunState(env_state, sac_state, replay, curriculum, key, jnp.zeros(E))
+
+    def init(self, keys: jax.Array, hp: dict) -> TrainState:
+        """K fresh runs from K keys and hyperparameters with a leading axis K."""
+        runs = jax.vmap(self._init_run)(keys, hp)
+        return TrainState(runs, jnp.zeros((), jnp.int32))
+
+    # ---------------------------------------------------------------- iteration
+    def _act(self, run: RunState, key: jax.Array, random_phase: jax.Array):
+        x = jnp.concatenate([run.env_state.obs, run.env_state.info["goal"]], axis=-1)
+        policy_action, _ = self.sac.sample_action(run.sac.actor_params, x, key)
+        random_action = jax.random.uniform(key, policy_action.shape, minval=-1.0, maxval=1.0)
+        return jnp.where(random_phase, random_action, policy_action)
+
+    def _step_run(self, run: RunState, key: jax.Array, random_phase: jax.Array):
+        """Act, step the envs and store the transitions of one run."""
+        state = run.env_state
+        action = self._act(run, key, random_phase)
+        next_state = jax.vmap(self.env.step)(state, action)
+        replay = rb.add(run.replay, state.obs, action, next_state.reward, next_state.obs,
+                        next_state.info["success"], state.info["goal"], next_state.done)
+        episode_return = run.episode_return + next_state.reward
+        return run._replace(env_state=next_state, replay=replay,
+                            episode_return=episode_return)
+
+    def _episode_boundary(self, run: RunState, key: jax.Array, hp: dict):
+        """Record the outcomes of finished episodes, reset those envs, pick new goals."""
+        done = run.env_state.done > 0
+        success = run.env_state.info["success"] > 0
+        reset_key, goal_key = jax.random.split(key)
+        curriculum = self._record_outcomes(run.curriculum, success, done, hp)
+        fresh = jax.vmap(self.env.reset)(jax.random.split(reset_key, done.shape[0]))
+        curriculum, (goals, info) = self._choose_goals(
+            curriculum, goal_key, fresh.obs, done, run.sac.actor_params, hp)
+        fresh = jax.vmap(self.env.set_goal)(fresh, goals)
+        episode = {"done": done, "success": success, "return": run.episode_return,
+                   "goal": goals, "curriculum": info}
+        run = run._replace(
+            env_state=where_tree(done, fresh, run.env_state),
+            curriculum=curriculum,
+            episode_return=jnp.where(done, 0.0, run.episode_return),
+        )
+        return run, episode
+
+    def _iteration(self, state: TrainState, hp: dict):
+        runs, env_steps = state
+        E = self.config.num_envs
+        keys = jax.vmap(lambda k: jax.random.split(k, 5))(runs.key)
+        runs = runs._replace(key=keys[:, 0])
+        random_phase = env_steps < self.config.sac.warmup_steps
+        runs = jax.vmap(self._step_run, in_axes=(0, 0, None))(runs, keys[:, 1], random_phase)
+        env_steps = env_steps + E
+        iteration = env_steps // E
+
+        def boundary(runs):
+            return jax.vmap(self._episode_boundary)(runs, keys[:, 2], hp)
+
+        def no_boundary(runs):
+            shapes = jax.eval_shape(boundary, runs)[1]
+            return runs, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        runs, episode = jax.lax.cond(jnp.any(runs.env_state.done > 0), boundary,
+                                     no_boundary, runs)
+
+        learning = env_steps >= self.learning_starts
+
+        def train(runs):
+            sac_state, metrics = jax.vmap(self._train_sac)(runs, keys[:, 3], hp)
+            return runs._replace(sac=sac_state), metrics
+
+        runs, sac_metrics = self._maybe(
+            learning & (iteration % self.train_period == 0), train, runs)
+        metrics = {"episode": episode, "sac": sac_metrics}
+        if self.learn_period is not None:
+            def learn(runs):
+                cur, m = jax.vmap(self._learn_curriculum)(runs, keys[:, 4], hp)
+                return runs._replace(curriculum=cur), m
+
+            runs, metrics["model"] = self._maybe(
+                learning & (iteration % self.learn_period == 0), learn, runs)
+        return TrainState(runs, env_steps), metrics
+
+    @staticmethod
+    def _maybe(predicate: jax.Array, fn, runs: RunState):
+        """`fn(runs)` under a real branch; metrics are NaN when it did not run."""
+        shapes = jax.eval_shape(fn, runs)[1]
+
+        def skip(runs):
+            return runs, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
+
+        return jax.lax.cond(predicate, fn, skip, runs)
+
+    # -------------------------------------------------------------------- chunks
+    def chunk(self, state: TrainState, hp: dict, iterations: int):
+        """`iterations` loop iterations, then a coverage evaluation; returns summaries."""
+        state, trace = jax.lax.scan(lambda s, _: self._iteration(s, hp), state, None,
+                                    length=iterations)
+        runs = state.runs
+        keys = jax.vmap(jax.random.split)(runs.key)
+        runs = runs._replace(key=keys[:, 0])
+        success = jax.vmap(self.evaluate)(runs.sac.actor_params, keys[:, 1])
+        return state._replace(runs=runs), summarise(trace, success)
+
+    def chunk_sizes(self) -> list[int]:
+        """Iterations of each chunk: full eval periods, then the remainder if any."""
+        total = math.ceil(self.config.steps / self.config.num_envs)
+        full, rest = divmod(total, self.iterations_per_eval)
+        return [self.iterations_per_eval] * full + ([rest] if rest else [])
+
+    def train(self, keys: jax.Array, hp: dict):
+        """The whole run as one pure function (chunks of equal size, scanned)."""
+        sizes = self.chunk_sizes()
+        if len(set(sizes)) != 1:
+            raise ConfigError(
+                f"train() runs equal chunks: steps ({self.config.steps}) must be a multiple "
+                f"of eval_every ({self.config.eval_every})")
+        state = self.init(keys, hp)
+        state, metrics = jax.lax.scan(
+            lambda s, _: self.chunk(s, hp, sizes[0]), state, None, length=len(sizes))
+        return state, metrics
+
+
+def summarise(trace: dict, success: jax.Array) -> dict:
+    """Per-run summaries of a chunk's per-iteration trace: arrays with leading axis K."""
+    episode = trace["episode"]
+    done = episode["done"].astype(jnp.float32)  # [I, K, E]
+    episodes = jnp.sum(done, axis=(0, 2))
+    summary = {
+        "coverage": jnp.mean(success, axis=-1),
+        "episodes": episodes,
+        "train_success_rate": jnp.sum(done * episode["success"], axis=(0, 2))
+        / jnp.maximum(episodes, 1),
+        "train_return": jnp.sum(done * episode["return"], axis=(0, 2)) / jnp.maximum(episodes, 1),
+    }
+    for group in ("sac", "model"):
+        for name, values in trace.get(group, {}).items():
+            summary[name] = jnp.nanmean(values, axis=0)
+    for name, values in episode["curriculum"].items():
+        summary[name] = jnp.sum(done * values, axis=(0, 2)) / jnp.maximum(episodes, 1)
+    summary["chosen_goals"] = episode["goal"]  # [I, K, E, G], valid where done
+    summary["chosen_mask"] = episode["done"]
+    return summary
+
+
+def make_train(config: TrainConfig) -> Trainer:
+    """The compiled-program builder for `config` (see the module docstring)."""
+    return Trainer(config)
