@@ -138,7 +138,7 @@ def from_dict(data: dict, cls: type = TrainConfig, prefix: str = "") -> Any:
     types_ = _field_types(cls)
     unknown = sorted(set(data) - set(types_))
     if unknown:
-        raise ConfigError(f"unknown config key {prefix}{unknown[0]!r}")
+        raise ConfigError(f"unknown config key '{prefix}{unknown[0]}'")
     values = {}
     for name, value in data.items():
         annotation = types_[name]

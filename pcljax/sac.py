@@ -185,7 +185,9 @@ class SAC:
         params = jax.tree.map(lambda p, u: p - learning_rate * u, params, updates)
         return params, opt_state
 
-    def update(self, state: SACState, batch: dict, key: jax.Array, hp: dict) -> tuple[SACState, dict]:
+    def update(
+        self, state: SACState, batch: dict, key: jax.Array, hp: dict
+    ) -> tuple[SACState, dict]:
         """One gradient step on critic, actor and temperature, then the Polyak target.
 
         `batch`: x = obs ++ goal, action, reward, next_x, terminal (1 on success: no

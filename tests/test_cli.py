@@ -1,0 +1,80 @@
+"""`pcljax train`: refusals (exit 2, one line, nothing written) and a short real run."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from pcljax.cli import app
+
+
+@pytest.fixture(scope="module")
+def runner():
+    return CliRunner()
+
+
+def refuse(runner, tmp_path, *args, match):
+    out = tmp_path / "run"
+    result = runner.invoke(app, ["train", "--out", str(out), *args])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and match in lines[0], result.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--env", "moon_lander"], "unknown environment 'moon_lander'"),
+    (["--curriculum", "magic"], "unknown curriculum 'magic'"),
+    (["--steps", "0"], "steps must be > 0"),
+    (["--steps", "-5"], "steps must be > 0"),
+    (["--seeds", "0"], "seeds must be > 0"),
+    (["--set", "sac.learning_rat=0.1"], "unknown config key 'sac.learning_rat'"),
+    (["--set", "nonsense"], "not of the form key=value"),
+    (["--set", "sac.batch_size=abc"], "sac.batch_size: expected an integer"),
+    (["--set", "env_options.warp_drive=1"], "bad option for environment"),
+    (["--set", "sac.gamma=1.5"], "sac.gamma must be in [0, 1)"),
+])
+def test_refusals(runner, tmp_path, args, match):
+    refuse(runner, tmp_path, *args, match=match)
+
+
+def test_malformed_and_unknown_config_files(runner, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("steps = = 3\n")
+    refuse(runner, tmp_path, "--config", str(bad), match="malformed config file")
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("[sac]\nwidth = 3\n")
+    refuse(runner, tmp_path, "--config", str(unknown), match="unknown config key 'sac.width'")
+    refuse(runner, tmp_path, "--config", str(tmp_path / "missing.toml"),
+           match="cannot read config file")
+
+
+def test_non_empty_run_folder_is_kept(runner, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep me")
+    result = runner.invoke(app, ["train", "--out", str(out)])
+    assert result.exit_code == 2 and "not empty" in result.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["precious.txt"]
+
+
+def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overrides):
+    out = tmp_path / "run"
+    config = tmp_path / "cfg.toml"
+    config.write_text("seeds = 2\n[sac]\ngamma = 0.95\n")
+    sets = [a for o in tiny_overrides for a in ("--set", o)]
+    result = runner.invoke(app, ["train", "--steps", "800", "--out", str(out), "--config",
+                                 str(config), "--no-progress", *sets])
+    assert result.exit_code == 0, result.output
+    resolved = json.loads((out / "config.json").read_text())
+    assert resolved["seeds"] == 2 and resolved["sac"]["gamma"] == 0.95
+    assert resolved["sac"]["hidden"] == [32, 32]
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [400, 800]
+    for r in records:
+        assert len(r["coverage"]) == 2 and r["env_steps_per_s"] > 0
+        assert len(r["chosen_goals"]) == 2
+    assert (out / "checkpoint.msgpack").stat().st_size > 0
+    again = runner.invoke(app, ["train", "--steps", "800", "--out", str(out), "--config",
+                                str(config), "--no-progress", "--overwrite", *sets])
+    assert again.exit_code == 0, again.output

@@ -1,0 +1,94 @@
+"""The scanned training program: reproducibility, seeds, HER relabelling, metrics."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pcljax import replay as rb
+from pcljax.config import ConfigError, resolve
+from pcljax.trainer import make_train, schedule, stack_hyperparameters
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_config):
+    trainer = make_train(tiny_config)
+    keys = jax.vmap(jax.random.key)(jnp.array([0, 1, 0]))  # runs 0 and 2 share a seed
+    hp = stack_hyperparameters(tiny_config)
+    state, metrics = jax.jit(trainer.train)(keys, hp)
+    return trainer, state, jax.device_get(metrics)
+
+
+def test_same_seed_reproduces_and_seeds_differ(trained):
+    _, state, metrics = trained
+    for name in ("critic_loss", "actor_loss", "train_return", "coverage", "temperature"):
+        np.testing.assert_array_equal(metrics[name][:, 0], metrics[name][:, 2])
+    assert not np.array_equal(metrics["critic_loss"][:, 0], metrics["critic_loss"][:, 1])
+    p = jax.tree.leaves(state.runs.sac.actor_params)[0]
+    np.testing.assert_array_equal(p[0], p[2])
+    assert not np.array_equal(p[0], p[1])
+
+
+def test_metrics_are_finite_and_counted(trained):
+    trainer, state, metrics = trained
+    assert metrics["coverage"].shape == (2, 3)  # 2 evaluations x 3 runs
+    assert np.all((metrics["coverage"] >= 0) & (metrics["coverage"] <= 1))
+    for name in ("critic_loss", "actor_loss", "temperature", "entropy"):
+        assert np.all(np.isfinite(metrics[name])), name
+    # 40-step episodes, 800 steps: at least 20 episodes per run (more if some succeed)
+    assert np.all(metrics["episodes"].sum(axis=0) >= 20)
+    chosen = metrics["chosen_mask"].sum(axis=(1, 3))
+    np.testing.assert_array_equal(chosen, metrics["episodes"])
+    assert int(state.env_steps) == 800
+    assert int(state.runs.replay.size[0]) == 800
+    # (800 - 200 warm-up) / 1 update per step
+    assert int(state.runs.sac.updates[0]) == 800 - 200 + 1
+
+
+def test_her_relabels_with_the_hold_rule(tiny_overrides):
+    config = resolve(overrides=tiny_overrides + ["replay.her_ratio=1.0",
+                                                 "env_options.success_tolerance=0.6"],
+                     steps=400, seeds=1)
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    state, _ = jax.jit(trainer.chunk, static_argnums=2)(
+        trainer.init(jax.vmap(jax.random.key)(jnp.array([3])), hp), hp, 400)
+    replay = jax.tree.map(lambda a: a[0], state.runs.replay)
+    run_hp = jax.tree.map(lambda a: a[0], hp)
+    key = jax.random.key(11)
+    batch = trainer._sac_batch(replay, key, run_hp)
+    index_key, future_key, _ = jax.random.split(key, 3)
+    index = rb.sample_indices(replay, index_key, config.sac.batch_size)
+    future = rb.future_index(replay, index, future_key)
+    next_obs = np.asarray(replay.next_obs)
+    ids, steps = np.asarray(replay.episode_id), np.asarray(replay.step_in_episode)
+    T = next_obs.shape[0]
+    goal = next_obs[np.asarray(future.slot), np.asarray(future.env), :1]
+    np.testing.assert_allclose(np.asarray(batch["x"][:, 2:]), goal)
+    expected = []
+    for b, (s, e) in enumerate(zip(np.asarray(index.slot), np.asarray(index.env), strict=True)):
+        ok = steps[s, e] >= 9
+        for lag in range(10):
+            p = (s - lag) % T
+            ok &= ids[p, e] == ids[s, e] and steps[p, e] == steps[s, e] - lag
+            ok &= abs(next_obs[p, e, 0] - goal[b, 0]) < 0.6
+        expected.append(float(ok))
+    np.testing.assert_array_equal(np.asarray(batch["reward"]), expected)
+    np.testing.assert_array_equal(np.asarray(batch["terminal"]), expected)
+    assert 0 < np.mean(expected) < 1  # both outcomes occur, so the test can fail
+
+
+def test_schedule():
+    assert schedule(14, 1, "x") == (14, 1)
+    assert schedule(16, 4, "x") == (4, 1)
+    assert schedule(2, 8, "x") == (1, 4)
+    with pytest.raises(ConfigError, match="divide"):
+        schedule(6, 4, "x")
+
+
+def test_chunks_cover_the_requested_steps(tiny_overrides):
+    trainer = make_train(resolve(overrides=tiny_overrides, steps=1000))
+    assert trainer.chunk_sizes() == [400, 400, 200]
+    with pytest.raises(ConfigError, match="multiple of eval_every"):
+        trainer.train(jax.vmap(jax.random.key)(jnp.arange(1)),
+                      stack_hyperparameters(trainer.config))
