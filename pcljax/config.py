@@ -51,6 +51,70 @@ class ReplayConfig:
 
 
 @dataclass(frozen=True)
+class MDNConfig:
+    """The mixture density network p(future achieved goal | s, a) and its training."""
+
+    hidden: tuple[int, ...] = (256, 256, 256)
+    num_mixtures: int = 8
+    #: nonlinearity of the hidden blocks: relu, tanh or gelu
+    activation: str = "relu"
+    dropout: float = 0.1
+    #: floor added to the softplus scales
+    min_scale: float = 1e-3
+    #: sgd or adam
+    optimizer: str = "adam"
+    learning_rate: float = 1e-3
+    max_grad_norm: float = 10.0
+    batch_size: int = 256
+    #: env steps (per run) between MDN updates
+    train_every: int = 4
+    #: "future": f(s_{t+k}) of the same episode (eq. 3); "next": f(s_{t+1})
+    target: str = "future"
+    lambda1: float = 1.0
+    lambda2: float = 0.1
+    lambda3: float = 1.0
+    #: Monte-Carlo samples per input for the KL term
+    kl_samples: int = 16
+
+
+@dataclass(frozen=True)
+class PCLConfig:
+    """Goal proposal, filtering and selection (Algorithm 1, sections 3.1-3.2)."""
+
+    #: uniform, weighted or multiweighted
+    strategy: str = "uniform"
+    adaptive_quantiles: bool = False
+    #: candidate goals M per proposal
+    num_samples: int = 1000
+    #: where candidates come from: "uniform" (the env's goal space) or "mdn"
+    candidates: str = "uniform"
+    #: "box": P(g in C | s0, a) (eq. 4); "density": p(g | s0, a)
+    score: str = "box"
+    #: half-width eps of the box C; None: the env's success tolerance
+    box_half_width: float | None = None
+    q_lower: float = 0.2
+    q_upper: float = 0.9
+    #: episodes with uniform goals before the MDN proposes
+    warmup_episodes: int = 20
+    beta1: float = 1.0
+    beta2: float = 1.0
+    beta3: float = 1.0
+    #: chosen goals remembered for the novelty term
+    recent_goals: int = 50
+    #: adaptive quantiles: outcome window N, target success rate, streak base alpha,
+    #: step lambda, and the bounds each quantile is clamped to
+    window: int = 20
+    success_target: float = 0.5
+    alpha: float = 1.05
+    quantile_lr: float = 0.01
+    q_lower_min: float = 0.0
+    q_lower_max: float = 0.6
+    q_upper_min: float = 0.61
+    q_upper_max: float = 1.0
+    mdn: MDNConfig = field(default_factory=MDNConfig)
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     env: str = "dc_motor"
     #: constructor arguments of the env, e.g. {"success_tolerance": 0.025}
@@ -66,6 +130,7 @@ class TrainConfig:
     eval_every: int = 5000
     sac: SACConfig = field(default_factory=SACConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+    pcl: PCLConfig = field(default_factory=PCLConfig)
 
 
 #: dotted names of the values that enter the compiled program as traced arrays
@@ -75,6 +140,22 @@ TRACED = (
     "sac.tau",
     "sac.init_temperature",
     "replay.her_ratio",
+    "pcl.q_lower",
+    "pcl.q_upper",
+    "pcl.beta1",
+    "pcl.beta2",
+    "pcl.beta3",
+    "pcl.success_target",
+    "pcl.alpha",
+    "pcl.quantile_lr",
+    "pcl.q_lower_min",
+    "pcl.q_lower_max",
+    "pcl.q_upper_min",
+    "pcl.q_upper_max",
+    "pcl.mdn.learning_rate",
+    "pcl.mdn.lambda1",
+    "pcl.mdn.lambda2",
+    "pcl.mdn.lambda3",
 )
 
 
@@ -84,9 +165,14 @@ def get(config: Any, dotted: str) -> Any:
     return config
 
 
-def hyperparameters(config: TrainConfig) -> dict[str, jnp.ndarray]:
-    """The traced hyperparameters, keyed by their last name ("learning_rate", ...)."""
-    return {name.split(".")[-1]: jnp.float32(get(config, name)) for name in TRACED}
+def hyperparameters(config: TrainConfig) -> dict[str, dict[str, jnp.ndarray]]:
+    """The traced hyperparameters as float32 scalars, grouped by section:
+    {"sac": {"learning_rate": ...}, "replay": {...}, "pcl": {...}, "mdn": {...}}."""
+    groups: dict[str, dict[str, jnp.ndarray]] = {}
+    for name in TRACED:
+        *section, key = name.split(".")
+        groups.setdefault(section[-1], {})[key] = jnp.float32(get(config, name))
+    return groups
 
 
 # ------------------------------------------------------------------- conversion
@@ -221,7 +307,8 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
 
 def validate(config: TrainConfig) -> TrainConfig:
     """Reject values that cannot run, with the field named; return the config."""
-    sac, replay = config.sac, config.replay
+    sac, replay, pcl = config.sac, config.replay, config.pcl
+    mdn = pcl.mdn
 
     def require(condition: bool, message: str) -> None:
         if not condition:
@@ -249,6 +336,50 @@ def validate(config: TrainConfig) -> TrainConfig:
     require(sac.batch_size <= replay.capacity,
             f"sac.batch_size ({sac.batch_size}) is larger than replay.capacity "
             f"({replay.capacity})")
+    require(pcl.strategy in ("uniform", "weighted", "multiweighted"),
+            f"pcl.strategy must be uniform, weighted or multiweighted, got {pcl.strategy!r}")
+    require(pcl.candidates in ("uniform", "mdn"),
+            f"pcl.candidates must be uniform or mdn, got {pcl.candidates!r}")
+    require(pcl.score in ("box", "density"),
+            f"pcl.score must be box or density, got {pcl.score!r}")
+    require(pcl.num_samples > 0, f"pcl.num_samples must be > 0, got {pcl.num_samples}")
+    require(pcl.box_half_width is None or pcl.box_half_width > 0,
+            f"pcl.box_half_width must be > 0, got {pcl.box_half_width}")
+    for name in ("q_lower", "q_upper", "q_lower_min", "q_lower_max", "q_upper_min",
+                 "q_upper_max", "success_target"):
+        value = getattr(pcl, name)
+        require(0 <= value <= 1, f"pcl.{name} must be in [0, 1], got {value}")
+    require(pcl.q_lower < pcl.q_upper,
+            f"pcl.q_lower ({pcl.q_lower}) must be below pcl.q_upper ({pcl.q_upper})")
+    require(pcl.q_lower_min <= pcl.q_lower_max and pcl.q_upper_min <= pcl.q_upper_max,
+            "pcl quantile bounds: each *_min must not exceed its *_max")
+    require(pcl.warmup_episodes >= 0,
+            f"pcl.warmup_episodes must be >= 0, got {pcl.warmup_episodes}")
+    require(pcl.recent_goals > 0 and pcl.window > 0,
+            "pcl.recent_goals and pcl.window must be > 0")
+    require(pcl.alpha > 0 and pcl.quantile_lr >= 0,
+            "pcl.alpha must be > 0 and pcl.quantile_lr >= 0")
+    for name in ("beta1", "beta2", "beta3"):
+        require(getattr(pcl, name) >= 0, f"pcl.{name} must be >= 0")
+    require(len(mdn.hidden) > 0 and all(w > 0 for w in mdn.hidden),
+            f"pcl.mdn.hidden must be positive layer widths, got {list(mdn.hidden)}")
+    require(mdn.num_mixtures > 0, f"pcl.mdn.num_mixtures must be > 0, got {mdn.num_mixtures}")
+    require(mdn.activation in ("relu", "tanh", "gelu"),
+            f"pcl.mdn.activation must be relu, tanh or gelu, got {mdn.activation!r}")
+    require(0 <= mdn.dropout < 1, f"pcl.mdn.dropout must be in [0, 1), got {mdn.dropout}")
+    require(mdn.min_scale > 0, f"pcl.mdn.min_scale must be > 0, got {mdn.min_scale}")
+    require(mdn.optimizer in ("sgd", "adam"),
+            f"pcl.mdn.optimizer must be sgd or adam, got {mdn.optimizer!r}")
+    require(mdn.learning_rate > 0, f"pcl.mdn.learning_rate must be > 0, got {mdn.learning_rate}")
+    require(mdn.max_grad_norm > 0, "pcl.mdn.max_grad_norm must be > 0")
+    require(0 < mdn.batch_size <= replay.capacity,
+            f"pcl.mdn.batch_size must be in (0, replay.capacity], got {mdn.batch_size}")
+    require(mdn.train_every > 0, f"pcl.mdn.train_every must be > 0, got {mdn.train_every}")
+    require(mdn.target in ("future", "next"),
+            f"pcl.mdn.target must be future or next, got {mdn.target!r}")
+    for name in ("lambda1", "lambda2", "lambda3"):
+        require(getattr(mdn, name) >= 0, f"pcl.mdn.{name} must be >= 0")
+    require(mdn.kl_samples > 0, f"pcl.mdn.kl_samples must be > 0, got {mdn.kl_samples}")
     return config
 
 

@@ -31,10 +31,12 @@ from pcljax import replay as rb
 from pcljax.config import ConfigError, TrainConfig, hyperparameters
 from pcljax.curriculum import Curriculum, UniformCurriculum
 from pcljax.evaluate import make_evaluate
+from pcljax.pcl import PCLCurriculum
 from pcljax.sac import SAC, SACState
 
 CURRICULA: dict[str, Callable[[GoalEnv, TrainConfig], Curriculum]] = {
     "uniform": lambda env, config: UniformCurriculum(env),
+    "pcl": lambda env, config: PCLCurriculum(env, config.pcl),
 }
 
 
@@ -178,7 +180,7 @@ class Trainer:
                 earlier, valid = rb.previous_index(replay, index, lag)
                 achieved = env.achieved_goal(replay.next_obs[earlier.slot, earlier.env])
                 reached = reached & valid & env.goal_reached(achieved, future_goal)
-            relabel = jax.random.uniform(relabel_key, reward.shape) < hp["her_ratio"]
+            relabel = jax.random.uniform(relabel_key, reward.shape) < hp["replay"]["her_ratio"]
             goal = jnp.where(relabel[:, None], future_goal, goal)
             reward = jnp.where(relabel, reached.astype(jnp.float32), reward)
             terminal = jnp.where(relabel, reached.astype(jnp.float32), terminal)
@@ -194,7 +196,7 @@ class Trainer:
         def one(sac_state, key):
             batch_key, update_key = jax.random.split(key)
             batch = self._sac_batch(run.replay, batch_key, hp)
-            return self.sac.update(sac_state, batch, update_key, hp)
+            return self.sac.update(sac_state, batch, update_key, hp["sac"])
 
         sac_state, metrics = jax.lax.scan(
             one, run.sac, jax.random.split(key, self.updates_per_call))
@@ -212,7 +214,7 @@ class Trainer:
     def _init_run(self, key: jax.Array, hp: dict) -> RunState:
         E = self.config.num_envs
         sac_key, cur_key, reset_key, goal_key, key = jax.random.split(key, 5)
-        sac_state = self.sac.init(sac_key, hp)
+        sac_state = self.sac.init(sac_key, hp["sac"])
         curriculum = self.curriculum.init(cur_key, hp)
         env_state = jax.vmap(self.env.reset)(jax.random.split(reset_key, E))
         curriculum, (goals, _) = self._choose_goals(
@@ -358,7 +360,9 @@ def summarise(trace: dict, success: jax.Array) -> dict:
         for name, values in trace.get(group, {}).items():
             summary[name] = jnp.nanmean(values, axis=0)
     for name, values in episode["curriculum"].items():
-        summary[name] = jnp.sum(done * values, axis=(0, 2)) / jnp.maximum(episodes, 1)
+        counted = (done > 0) & jnp.isfinite(values)
+        summary[name] = jnp.sum(jnp.where(counted, values, 0.0), axis=(0, 2)) / jnp.sum(
+            counted, axis=(0, 2))
     summary["chosen_goals"] = episode["goal"]  # [I, K, E, G], valid where done
     summary["chosen_mask"] = episode["done"]
     return summary
