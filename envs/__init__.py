@@ -8,9 +8,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 
 from envs.base import GoalEnv, State
 from envs.dc_motor import DCMotor
+from envs.point_maze import PointMaze
 
 __all__ = ["GoalEnv", "State", "make", "register", "registered"]
 
@@ -44,3 +46,11 @@ def make(name: str, **overrides) -> GoalEnv:
 
 
 register("dc_motor", DCMotor)
+register("point_maze/u", partial(PointMaze, "u"))
+register("point_maze/medium", partial(PointMaze, "medium"))
+register("point_maze/large", partial(PointMaze, "large"))
+register("point_maze/u_diverse_g", partial(PointMaze, "u_diverse_g"))
+register("point_maze/medium_diverse_g", partial(PointMaze, "medium_diverse_g"))
+register("point_maze/large_diverse_g", partial(PointMaze, "large_diverse_g"))
+register("point_maze/bidirectional", partial(PointMaze, "bidirectional"))
+register("point_maze/square21", partial(PointMaze, "square21"))

@@ -8,7 +8,10 @@ the joint velocity clipped to [-5, 5] after every step. gymnasium-robotics clips
 each step instead; both give the same trajectory of positions, ours also keeps the
 observed velocity inside the clip range. Each wall cell is one box of half-size 0.5 s
 and half-height 0.2 s (s = `maze_size_scaling`) centred on its cell; cell (i, j) has its
-centre at x = (j + 0.5) s - W s / 2, y = L s / 2 - (i + 0.5) s (W columns, L rows).
+centre at x = (j + 0.5) s - W s / 2, y = L s / 2 - (i + 0.5) s (W columns, L rows). The
+walls are centred on the ball's plane z = 0 rather than standing on it as in
+gymnasium-robotics: the same contacts while the ball is outside a wall, but a ball whose
+centre got into a wall would find the nearest wall face beside it, not below it.
 
 The model is built for speed under MJX, and the same model runs on native MuJoCo:
 
@@ -20,9 +23,12 @@ The model is built for speed under MJX, and the same model runs on native MuJoCo
   bounding sphere) as contact candidates each step instead of one constraint row per
   wall. Wall cells stay separate unit boxes: merged long walls have large bounding
   spheres that crowd the wall actually being touched out of the nearest few.
-- One Newton iteration and one line-search iteration (frictionless contacts on a
-  2-DoF point mass make the problem nearly quadratic); the tests bound the error
-  against native MuJoCo with gymnasium-robotics' 20 iterations.
+- Two Newton iterations and one line-search iteration. With float64 this already
+  matches native MuJoCo with 50 iterations to 1e-13 m; one Newton iteration is not
+  enough where the ball meets two wall boxes at once (a seam or a corner) and drifted
+  up to 0.8 m from native MuJoCo over 300 random full-force steps, for 10-15 % more
+  speed. What is left in float32 is rounding, amplified where the ball glances off a
+  wall's convex corner; the tests bound it.
 
 Observation [x, y, vx, vy, 1 - steps / episode_length]; the achieved goal is (x, y);
 success when the Euclidean distance to the goal is <= `success_tolerance` (0.45, as in
@@ -82,7 +88,7 @@ def cell_to_xy(cells: np.ndarray, rows: int, cols: int, scaling: float = 1.0) ->
 def build_mjcf(
     layout: Layout,
     maze_size_scaling: float = 1.0,
-    solver_iterations: int = 1,
+    solver_iterations: int = 2,
     ls_iterations: int = 1,
     max_geom_pairs: int | None = 4,
 ) -> str:
@@ -92,7 +98,7 @@ def build_mjcf(
     s = maze_size_scaling
     centres = cell_to_xy(cells.walls, rows, cols, s)
     walls = "\n".join(
-        f'    <geom name="block_{i}_{j}" type="box" pos="{x:.6g} {y:.6g} {WALL_HALF_HEIGHT * s:.6g}"'
+        f'    <geom name="block_{i}_{j}" type="box" pos="{x:.6g} {y:.6g} 0"'
         f' size="{0.5 * s:.6g} {0.5 * s:.6g} {WALL_HALF_HEIGHT * s:.6g}"'
         ' contype="0" conaffinity="1" rgba="0.7 0.5 0.3 1"/>'
         for (i, j), (x, y) in zip(cells.walls, centres, strict=True)
@@ -142,7 +148,7 @@ class PointMaze(GoalEnv):
         eval_attempts: int = 4,
         position_noise: float = 0.25,
         maze_size_scaling: float = 1.0,
-        solver_iterations: int = 1,
+        solver_iterations: int = 2,
         ls_iterations: int = 1,
         max_geom_pairs: int | None = 4,
     ):
@@ -277,13 +283,14 @@ class PointMaze(GoalEnv):
         return jnp.concatenate([data.qpos, data.qvel, remaining[None]]).astype(jnp.float32)
 
     def _reset_physics(self, rng: jax.Array) -> tuple[mjx.Data, jax.Array]:
-        data = self._data0.replace(qpos=self.sample_start(rng))
+        data = self._data0.replace(qpos=self.sample_start(rng).astype(self._data0.qpos.dtype))
         return data, self._observe(data, jnp.zeros((), jnp.int32))
 
     def _physics_step(
         self, data: mjx.Data, action: jax.Array, steps: jax.Array
     ) -> tuple[mjx.Data, jax.Array]:
-        data = mjx.step(self.mjx_model, data.replace(ctrl=jnp.clip(action, -1.0, 1.0)))
+        ctrl = jnp.clip(action, -1.0, 1.0).astype(data.ctrl.dtype)
+        data = mjx.step(self.mjx_model, data.replace(ctrl=ctrl))
         data = data.replace(qvel=jnp.clip(data.qvel, -VELOCITY_LIMIT, VELOCITY_LIMIT))
         return data, self._observe(data, steps)
 

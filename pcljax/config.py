@@ -37,8 +37,8 @@ class SACConfig:
     target_entropy: float | None = None
     #: env steps (per env) of uniformly random actions before the policy acts and learns
     warmup_steps: int = 1000
-    #: `gradient_steps` updates every `train_every` env steps (per env)
-    train_every: int = 1
+    #: `gradient_steps` updates every `train_every` env steps (the paper tuned 6-16)
+    train_every: int = 8
     gradient_steps: int = 1
 
 

@@ -8,6 +8,7 @@ TINY = [
     "sac.hidden=[32, 32]",
     "sac.batch_size=64",
     "sac.warmup_steps=200",
+    "sac.train_every=1",
     "replay.capacity=5000",
     "eval_every=400",
     "env_options.episode_length=40",

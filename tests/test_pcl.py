@@ -1,0 +1,133 @@
+"""PCL's selection pieces on hand-made inputs, the adaptive rule against a plain-Python
+transcription of section 3.2.2, and the PCL loop compiled and vmapped."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pcljax import pcl
+from pcljax.config import resolve
+from pcljax.trainer import make_train, stack_hyperparameters
+
+
+def test_band_mask_on_hand_made_scores():
+    scores = jnp.array([5.0, 0.0, 9.0, 3.0, 1.0, 8.0, 2.0, 7.0, 4.0, 6.0])
+    # linear-interpolated quantiles of 0..9: q(0.2) = 1.8, q(0.8) = 7.2
+    mask = pcl.band_mask(scores, 0.2, 0.8)
+    np.testing.assert_array_equal(np.asarray(mask), (scores >= 2) & (scores <= 7))
+    assert bool(jnp.all(pcl.band_mask(scores, 0.0, 1.0)))
+
+
+def probabilities(logits):
+    return np.asarray(jax.nn.softmax(logits))
+
+
+def test_weighted_is_proportional_within_the_band():
+    weights = jnp.array([0.1, 0.2, 0.3, 0.4])
+    mask = jnp.array([True, True, False, True])
+    np.testing.assert_allclose(probabilities(pcl.selection_logits(weights, mask)),
+                               [0.1 / 0.7, 0.2 / 0.7, 0.0, 0.4 / 0.7], rtol=1e-6)
+
+
+def test_weighted_falls_back_to_uniform_below_1e_12():
+    weights = jnp.array([1e-14, 3e-14, 2e-13, 1e-15])
+    mask = jnp.array([True, False, True, True])
+    np.testing.assert_allclose(probabilities(pcl.selection_logits(weights, mask)),
+                               [1 / 3, 0, 1 / 3, 1 / 3], rtol=1e-6)
+
+
+def test_multiweighted_terms():
+    hp = {"beta1": 2.0, "beta2": 0.0, "beta3": 0.0}
+    p, p_old = jnp.array([0.1, 0.5, 0.9]), jnp.array([0.3, 0.5, 0.2])
+    novel = jnp.array([1.0, 2.0, 0.5])
+    np.testing.assert_allclose(pcl.multiweighted_score(p, p_old, novel, hp), [0.18, 0.5, 0.18],
+                               rtol=1e-6)
+    hp = {"beta1": 0.0, "beta2": 1.5, "beta3": 0.0}
+    np.testing.assert_allclose(pcl.multiweighted_score(p, p_old, novel, hp), [0.3, 0.0, 1.05],
+                               rtol=1e-6)
+    hp = {"beta1": 0.0, "beta2": 0.0, "beta3": 0.5}
+    np.testing.assert_allclose(pcl.multiweighted_score(p, p_old, novel, hp), [0.5, 1.0, 0.25])
+
+
+def test_novelty_uses_only_remembered_goals():
+    goals = jnp.array([[0.0, 0.0], [3.0, 4.0]])
+    recent = jnp.array([[0.0, 1.0], [3.0, 0.0], [100.0, 100.0]])
+    valid = jnp.array([True, True, False])
+    np.testing.assert_allclose(pcl.novelty(goals, recent, valid), [1.0, 4.0])
+    np.testing.assert_allclose(pcl.novelty(goals, recent, jnp.zeros(3, bool)), [0.0, 0.0])
+
+
+def reference_adaptive(outcomes, q_lower, q_upper, hp, window):
+    """Section 3.2.2 transcribed literally, with the clamp read as intended."""
+    history, trace = [], []
+    for outcome in outcomes:
+        history = (history + [outcome])[-window:]
+        sr = sum(history) / len(history)
+        s = 0
+        for value in reversed(history):
+            if value != history[-1]:
+                break
+            s += 1
+        cf = (1 - abs(sr - hp["success_target"])) * hp["alpha"] ** s
+        sign = -1 if outcome == 1 else 1
+        q_lower = min(max(q_lower + sign * hp["quantile_lr"] * cf, hp["q_lower_min"]),
+                      hp["q_lower_max"])
+        q_upper = min(max(q_upper + sign * hp["quantile_lr"] * cf, hp["q_upper_min"]),
+                      hp["q_upper_max"])
+        q_lower = min(q_lower, q_upper - pcl.QUANTILE_GAP)
+        trace.append((q_lower, q_upper, s))
+    return trace
+
+
+def test_adaptive_quantiles_follow_the_formula():
+    hp = {"success_target": 0.6, "alpha": 1.3, "quantile_lr": 0.05, "q_lower_min": 0.05,
+          "q_lower_max": 0.5, "q_upper_min": 0.62, "q_upper_max": 0.95}
+    rng = np.random.default_rng(0)
+    outcomes = [1, 1, 1, 1, 1, 1, 1, 0, 0, 1] + rng.integers(0, 2, 30).tolist() + [0] * 12
+    window = 8
+    expected = reference_adaptive(outcomes, 0.3, 0.8, hp, window)
+    ring = jnp.zeros(window)
+    q_lower, q_upper = jnp.float32(0.3), jnp.float32(0.8)
+    hit_bounds = set()
+    for count, (outcome, (ql, qu, s)) in enumerate(zip(outcomes, expected, strict=True), 1):
+        ring = ring.at[(count - 1) % window].set(outcome)
+        assert int(pcl.streak(ring, jnp.int32(count))) == s
+        q_lower, q_upper = pcl.adapt_quantiles(q_lower, q_upper, ring, jnp.int32(count), hp)
+        np.testing.assert_allclose([float(q_lower), float(q_upper)], [ql, qu], atol=1e-5)
+        hit_bounds |= {v for v in (ql, qu) if v in (0.05, 0.95, 0.62, 0.5)}
+    assert {0.05, 0.62} <= hit_bounds and 0.95 in hit_bounds  # clamps were exercised
+
+
+@pytest.fixture(scope="module")
+def pcl_run(tiny_overrides):
+    config = resolve(
+        overrides=tiny_overrides + ["pcl.strategy=multiweighted", "pcl.adaptive_quantiles=true",
+                                    "pcl.mdn.hidden=[32, 32]", "pcl.num_samples=128",
+                                    "pcl.warmup_episodes=5", "pcl.mdn.batch_size=64"],
+        curriculum="pcl", steps=2000, seeds=2)
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    config_keys = jax.vmap(jax.random.key)(jnp.array([0, 1]))
+    state, metrics = jax.jit(trainer.train)(config_keys, hp)
+    return config, state, jax.device_get(metrics)
+
+
+def test_pcl_loop_runs_vmapped_with_finite_losses(pcl_run):
+    config, state, metrics = pcl_run
+    for name in ("mdn_loss", "mdn_nll", "mdn_kl", "mdn_l2", "critic_loss"):
+        assert np.all(np.isfinite(metrics[name])), name
+    # after the 5 warm-up episodes every choice comes from the model
+    assert metrics["proposed_by_model"][-1].min() == 1.0
+    assert np.all(metrics["band_size"][-1] > 0)
+    assert np.all(metrics["band_size"][-1] <= config.pcl.num_samples)
+    assert not np.array_equal(metrics["mdn_loss"][:, 0], metrics["mdn_loss"][:, 1])
+    # MDN trained every 4 env steps once learning started (step 200)
+    assert int(state.runs.curriculum.mdn.updates[0]) == (2000 - 200) // 4 + 1
+    assert np.all((metrics["q_lower"] < metrics["q_upper"]))
+
+
+def test_chosen_goals_stay_in_the_goal_space(pcl_run):
+    _, _, metrics = pcl_run
+    goals = metrics["chosen_goals"][metrics["chosen_mask"]]
+    assert goals.size > 0 and goals.min() >= -1 and goals.max() <= 1
