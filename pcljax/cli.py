@@ -35,6 +35,10 @@ def train(
     num_envs: Annotated[int | None, typer.Option(help="Parallel envs per run.")] = None,
     out: Annotated[Path | None, typer.Option(help="Run folder (default runs/<env>-<curriculum>-<time>).")] = None,  # noqa: E501
     config: Annotated[Path | None, typer.Option(help="TOML or JSON config file.")] = None,
+    strategy: Annotated[str | None, typer.Option(
+        help="PCL selection strategy: uniform, weighted or multiweighted.")] = None,
+    adaptive_quantiles: Annotated[bool | None, typer.Option(
+        "--adaptive-quantiles/--static-quantiles", help="PCL adaptive quantiles.")] = None,
     overrides: Annotated[list[str] | None, typer.Option(
         "--set", help="Override any config field: --set sac.learning_rate=1e-3 (repeatable).")
     ] = None,
@@ -48,6 +52,11 @@ def train(
     from pcljax.config import ConfigError, resolve
     from pcljax.runner import run
 
+    overrides = list(overrides or [])
+    if strategy is not None:
+        overrides.insert(0, f"pcl.strategy={strategy}")
+    if adaptive_quantiles is not None:
+        overrides.insert(0, f"pcl.adaptive_quantiles={str(adaptive_quantiles).lower()}")
     try:
         cfg = resolve(config, overrides, env=env, curriculum=curriculum, steps=steps,
                       seeds=seeds, seed=seed, num_envs=num_envs)

@@ -33,6 +33,9 @@ def refuse(runner, tmp_path, *args, match):
     (["--set", "sac.batch_size=abc"], "sac.batch_size: expected an integer"),
     (["--set", "env_options.warp_drive=1"], "bad option for environment"),
     (["--set", "sac.gamma=1.5"], "sac.gamma must be in [0, 1)"),
+    (["--curriculum", "pcl", "--strategy", "greedy"], "pcl.strategy must be"),
+    (["--set", "pcl.q_lower=0.9", "--set", "pcl.q_upper=0.5"], "must be below pcl.q_upper"),
+    (["--set", "sac.batch_size=9999999"], "larger than replay.capacity"),
 ])
 def test_refusals(runner, tmp_path, args, match):
     refuse(runner, tmp_path, *args, match=match)
