@@ -124,7 +124,7 @@ def test_pcl_loop_runs_vmapped_with_finite_losses(pcl_run):
     assert not np.array_equal(metrics["mdn_loss"][:, 0], metrics["mdn_loss"][:, 1])
     # MDN trained every 4 env steps once learning started (step 200)
     assert int(state.runs.curriculum.mdn.updates[0]) == (2000 - 200) // 4 + 1
-    assert np.all((metrics["q_lower"] < metrics["q_upper"]))
+    assert np.all(metrics["q_lower"] < metrics["q_upper"])
 
 
 def test_chosen_goals_stay_in_the_goal_space(pcl_run):
