@@ -92,3 +92,17 @@ def test_chunks_cover_the_requested_steps(tiny_overrides):
     with pytest.raises(ConfigError, match="multiple of eval_every"):
         trainer.train(jax.vmap(jax.random.key)(jnp.arange(1)),
                       stack_hyperparameters(trainer.config))
+
+
+def test_checkpoint_round_trip(trained, tmp_path):
+    from pcljax import io
+
+    trainer, state, _ = trained
+    io.save_checkpoint(tmp_path, state)
+    template = jax.eval_shape(lambda: state)
+    template = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
+    restored = io.load_checkpoint(tmp_path, template)
+    for got, want in zip(jax.tree.leaves(restored), jax.tree.leaves(state), strict=True):
+        if jax.dtypes.issubdtype(want.dtype, jax.dtypes.prng_key):
+            got, want = jax.random.key_data(got), jax.random.key_data(want)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
