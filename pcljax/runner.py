@@ -14,7 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from pcljax import io
 from pcljax import replay as rb
 from pcljax.config import TrainConfig
-from pcljax.trainer import Trainer, make_train, stack_hyperparameters
+from pcljax.trainer import Trainer, make_train, shard_runs, stack_hyperparameters
 
 #: summaries logged per evaluation as one value per run
 PER_RUN = ("coverage", "episodes", "train_success_rate", "train_return")
@@ -49,8 +49,8 @@ def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
     out = io.prepare_run_dir(out, overwrite)
     trainer: Trainer = make_train(config)
     io.create_run_dir(out, config, overwrite)
-    hp = stack_hyperparameters(config)
-    keys = run_keys(config)
+    hp = shard_runs(stack_hyperparameters(config), config.seeds)
+    keys = shard_runs(run_keys(config), config.seeds)
 
     start = time.perf_counter()
     state = jax.jit(trainer.init)(keys, hp)
@@ -64,7 +64,8 @@ def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
     replay_mb = rb.nbytes(state.runs.replay) / 2**20
     console.print(
         f"[bold]pcljax[/] {config.env} / {config.curriculum}: {config.seeds} run(s) x "
-        f"{config.steps} env steps, replay {replay_mb:.1f} MiB, "
+        f"{config.steps} env steps on {len(jax.local_devices())} device(s), "
+        f"replay {replay_mb:.1f} MiB, "
         f"compiled in {compile_seconds:.1f} s -> {out}"
     )
 

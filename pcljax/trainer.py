@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import envs
 from envs.base import GoalEnv, State
@@ -366,6 +367,24 @@ def summarise(trace: dict, success: jax.Array) -> dict:
     summary["chosen_goals"] = episode["goal"]  # [I, K, E, G], valid where done
     summary["chosen_mask"] = episode["done"]
     return summary
+
+
+def shard_runs(tree: Any, runs: int) -> Any:
+    """Place a pytree whose leaves lead with the run axis across all local devices
+    (leaves without that axis are replicated). With one device, or a run count the
+    devices do not divide, the tree is returned as is."""
+    devices = jax.local_devices()
+    if len(devices) < 2 or runs % len(devices):
+        return tree
+    mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
+    split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+    def place(leaf):
+        leading = getattr(leaf, "ndim", 0) > 0 and leaf.shape[0] == runs
+        return jax.device_put(leaf, split if leading else replicated)
+
+    return jax.tree.map(place, tree)
 
 
 def make_train(config: TrainConfig) -> Trainer:

@@ -259,6 +259,18 @@ def test_sample_goal_rejects_the_start_cell():
     assert np.any(np.all(np.abs(goals - np.array([1.0, -1.0])) <= 0.5, axis=1))
 
 
+def test_reset_with_goal_starts_away_from_the_goal():
+    env = PointMaze("u")
+    goals = np.repeat(env.eval_goals(), 64, axis=0)
+    keys = jax.random.split(jax.random.key(4), len(goals))
+    states = jax.jit(jax.vmap(env.reset_with_goal))(keys, jnp.asarray(goals))
+    start_cells = np.asarray(env.cell_centre(states.obs[:, :2]))
+    assert np.linalg.norm(start_cells - goals, axis=1).min() > 0.5
+    assert len(np.unique(start_cells, axis=0)) == 7  # still every other free cell
+    np.testing.assert_array_equal(states.info["goal"], goals)
+    np.testing.assert_array_equal(states.obs[:, 2:], np.tile([0.0, 0.0, 1.0], (len(goals), 1)))
+
+
 # ----------------------------------------------------------------- success rule
 def test_success_tolerance_is_euclidean_and_inclusive():
     env = PointMaze("u")
