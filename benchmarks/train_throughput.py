@@ -73,23 +73,27 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps per measurement")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 4])
+    parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    parser.add_argument("--curricula", nargs="+", default=["uniform", "pcl"],
+                        choices=["uniform", "pcl"])
     args = parser.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"jax {jax.__version__} on {jax.devices()[0].platform}\n")
     print("| config | curriculum | seeds | env steps/s (all seeds) | per seed | compile s |")
     print("| --- | --- | --- | --- | --- | --- |")
-    for name, overrides in CONFIGS.items():
+    for name in args.configs:
+        overrides = CONFIGS[name]
         steps = (1400 if args.quick else 5600) if name == "paper-like" else (
             2000 if args.quick else 8000)
-        for curriculum in ("uniform", "pcl"):
+        for curriculum in args.curricula:
             for seeds in args.seeds:
                 r = loop_throughput(curriculum, overrides, seeds, steps)
                 print(f"| {name} | {curriculum} | {seeds} | {r['steps_per_s']:.0f} | "
                       f"{r['steps_per_s'] / seeds:.0f} | {r['compile_s']:.1f} |", flush=True)
     print("\n| config | goal proposal (M = 1000) ms | MDN update ms |")
     print("| --- | --- | --- |")
-    for name, overrides in CONFIGS.items():
-        t = proposal_and_mdn_cost(overrides)
+    for name in args.configs:
+        t = proposal_and_mdn_cost(CONFIGS[name])
         print(f"| {name} | {t['proposal_ms']:.2f} | {t['mdn_update_ms']:.2f} |", flush=True)
 
 

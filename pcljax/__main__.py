@@ -1,0 +1,5 @@
+"""`python -m pcljax ...` is the `pcljax` command."""
+
+from pcljax.cli import main
+
+main()
