@@ -93,7 +93,7 @@ def main() -> None:
     default = QUICK_MAZES if args.quick else tuple(LAYOUTS)
     mazes = args.mazes.split(",") if args.mazes else list(default)
     batches = [int(b) for b in args.batches.split(",")]
-    repeats = 1 if args.quick else 3
+    repeats = 1 if args.quick else 2
     # the same number of env steps per timed call at every batch size
     env_steps = 8000 if args.quick else 32000
 

@@ -23,10 +23,11 @@ The model is built for speed under MJX, and the same model runs on native MuJoCo
   bounding sphere) as contact candidates each step instead of one constraint row per
   wall. Wall cells stay separate unit boxes: merged long walls have large bounding
   spheres that crowd the wall actually being touched out of the nearest few.
-- Two Newton iterations and one line-search iteration. With float64 this already
-  matches native MuJoCo with 50 iterations to 1e-13 m; one Newton iteration is not
-  enough where the ball meets two wall boxes at once (a seam or a corner) and drifted
-  up to 0.8 m from native MuJoCo over 300 random full-force steps, for 10-15 % more
+- Two Newton iterations and one line-search iteration. In float64 this matches native
+  MuJoCo with 50 iterations to rounding (median 6e-14 m over 16 rollouts of 300 random
+  full-force steps). One Newton iteration is not enough where the ball meets two wall
+  boxes at once (a seam or a corner): it drifted up to 0.8 m from native MuJoCo over
+  300 random full-force steps, and the second iteration costs only 10-15 % of the
   speed. What is left in float32 is rounding, amplified where the ball glances off a
   wall's convex corner; the tests bound it.
 
@@ -38,7 +39,9 @@ on success and truncation at `episode_length`.
 Starts: a reset cell drawn uniformly, its centre plus uniform noise of +-`position_noise`
 s on x and y, at rest. For mazes without "g"/"r"/"c" cells (the plain U, medium and
 large) every free cell is a reset and a goal cell, as in gymnasium-robotics, so the
-start cell is drawn uniformly from all free cells at each reset.
+start cell is drawn uniformly from all free cells at each reset. As there, start and
+goal are kept apart: `reset` draws the start and then a goal away from its cell,
+`reset_with_goal` (evaluation) a start cell away from the given goal.
 """
 
 from __future__ import annotations
@@ -52,15 +55,23 @@ from mujoco import mjx
 from envs.base import GoalEnv, State
 from envs.maze_layouts import LAYOUTS, Cells, Layout, parse_layout
 
-__all__ = ["BALL_RADIUS", "DEFAULT_EPISODE_LENGTH", "PointMaze", "build_mjcf", "cell_to_xy"]
+__all__ = [
+    "BALL_RADIUS",
+    "DEFAULT_EPISODE_LENGTH",
+    "VELOCITY_LIMIT",
+    "PointMaze",
+    "build_mjcf",
+    "cell_to_xy",
+]
 
 BALL_RADIUS = 0.1
 #: velocity clip of gymnasium-robotics' PointEnv, m/s on each axis
 VELOCITY_LIMIT = 5.0
 #: wall half-height as a fraction of `maze_size_scaling` (gymnasium's maze_height / 2)
 WALL_HALF_HEIGHT = 0.2
-#: goal samples drawn per `sample_goal` call, the first one away from the start is kept
-GOAL_TRIES = 8
+#: draws per `sample_goal` / `sample_start` call, of which the first one that keeps
+#: start and goal apart is used
+SAMPLE_TRIES = 16
 
 #: episode lengths: gymnasium-robotics' `max_episode_steps` for its mazes, the paper's
 #: 600 for its own two (and for custom layouts)
@@ -136,8 +147,10 @@ def build_mjcf(
 class PointMaze(GoalEnv):
     """Goal-conditioned MJX point maze (see the module docstring).
 
-    `maze` is a registered layout name (`envs.maze_layouts.LAYOUTS`) or a layout itself.
-    `pipeline_state` is the `mjx.Data` of the episode.
+    `maze` is a registered layout name (`envs.maze_layouts.LAYOUTS`) or a layout itself;
+    `episode_length` defaults to `DEFAULT_EPISODE_LENGTH[maze]` (600 for a custom layout).
+    `pipeline_state` is the `mjx.Data` of the episode. The goal space bounds
+    (`goal_low`, `goal_high`) are the bounding box of the free cells.
     """
 
     def __init__(
@@ -156,7 +169,7 @@ class PointMaze(GoalEnv):
             if maze not in LAYOUTS:
                 raise ValueError(f"unknown maze {maze!r}; choose one of {', '.join(LAYOUTS)}")
             self.maze_name = maze
-            layout = LAYOUTS[maze]
+            layout = [list(row) for row in LAYOUTS[maze]]
             default_length = DEFAULT_EPISODE_LENGTH[maze]
         else:
             self.maze_name = "custom"
@@ -244,47 +257,58 @@ class PointMaze(GoalEnv):
         return jnp.linalg.norm(achieved - goal, axis=-1) <= self.success_tolerance
 
     # ------------------------------------------------------------------- sampling
-    def _noise(self, rng: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-        scale = self.position_noise * self.maze_size_scaling
-        return jax.random.uniform(rng, shape, jnp.float32, -scale, scale)
+    def _first_apart(self, points: jax.Array, others: jax.Array) -> jax.Array:
+        """Index of the first of `points` [K, 2] farther than 0.5 s from all of `others`
+        [M, 2] (0 when none is, or when there are no others)."""
+        if others.shape[0] == 0:
+            return jnp.zeros((), jnp.int32)
+        dist = jnp.linalg.norm(points[:, None, :] - others[None, :, :], axis=-1).min(axis=1)
+        return jnp.argmax(dist > 0.5 * self.maze_size_scaling)
 
-    def sample_start(self, rng: jax.Array) -> jax.Array:
-        """A start position: a uniform reset cell's centre plus the position noise."""
+    def sample_start(self, rng: jax.Array, goal: jax.Array | None = None) -> jax.Array:
+        """A start: a uniform reset cell's centre plus the position noise.
+
+        Given a goal, reset cells whose centre lies within 0.5 s of it are redrawn, as
+        gymnasium-robotics does (`SAMPLE_TRIES` draws, the first far enough is kept; if
+        none is, which has probability below 1e-12 for the registered mazes, the first).
+        """
         rng_cell, rng_noise = jax.random.split(rng)
-        cell = jax.random.randint(rng_cell, (), 0, len(self.reset_centres))
-        return jnp.asarray(self.reset_centres)[cell] + self._noise(rng_noise, (2,))
+        cells = jax.random.randint(rng_cell, (SAMPLE_TRIES,), 0, len(self.reset_centres))
+        centres = jnp.asarray(self.reset_centres)[cells]
+        pick = 0 if goal is None else self._first_apart(centres, jnp.reshape(goal, (1, 2)))
+        scale = self.position_noise * self.maze_size_scaling
+        return centres[pick] + jax.random.uniform(rng_noise, (2,), jnp.float32, -scale, scale)
 
     def sample_goal(self, rng: jax.Array, start: jax.Array | None = None) -> jax.Array:
         """The uniform baseline: a uniform goal cell, a uniform point in it (+-0.5 s).
 
         Points within 0.5 s of the start's cell centre (of `start`, else of every fixed
-        start cell that is no goal cell) are rejected, as gymnasium-robotics keeps the
-        start and the goal apart: `GOAL_TRIES` samples are drawn and the first one that
-        is far enough is kept (all too close, which has probability below 1e-7 for the
-        registered mazes: the first).
+        start cell that is no goal cell) are redrawn, as gymnasium-robotics keeps start
+        and goal apart: `SAMPLE_TRIES` draws, the first far enough is kept (if none is,
+        which has probability below 1e-12 for the registered mazes, the first).
         """
         s = self.maze_size_scaling
         rng_cell, rng_offset = jax.random.split(rng)
-        cells = jax.random.randint(rng_cell, (GOAL_TRIES,), 0, len(self.goal_centres))
-        offsets = jax.random.uniform(rng_offset, (GOAL_TRIES, 2), jnp.float32, -0.5 * s, 0.5 * s)
+        cells = jax.random.randint(rng_cell, (SAMPLE_TRIES,), 0, len(self.goal_centres))
+        offsets = jax.random.uniform(rng_offset, (SAMPLE_TRIES, 2), jnp.float32, -0.5 * s, 0.5 * s)
         goals = jnp.asarray(self.goal_centres)[cells] + offsets
         if start is None:
             avoid = jnp.asarray(self.start_only_centres, jnp.float32)
         else:
-            avoid = self.cell_centre(jnp.asarray(start, jnp.float32))[None]
-        if avoid.shape[0] == 0:
-            return goals[0]
-        dist = jnp.linalg.norm(goals[:, None, :] - avoid[None, :, :], axis=-1).min(axis=1)
-        return goals[jnp.argmax(dist > 0.5 * s)]
+            avoid = self.cell_centre(jnp.reshape(jnp.asarray(start, jnp.float32), (1, 2)))
+        return goals[self._first_apart(goals, avoid)]
 
     # -------------------------------------------------------------------- physics
     def _observe(self, data: mjx.Data, steps: jax.Array) -> jax.Array:
         remaining = 1.0 - steps.astype(jnp.float32) / self.episode_length
         return jnp.concatenate([data.qpos, data.qvel, remaining[None]]).astype(jnp.float32)
 
-    def _reset_physics(self, rng: jax.Array) -> tuple[mjx.Data, jax.Array]:
-        data = self._data0.replace(qpos=self.sample_start(rng).astype(self._data0.qpos.dtype))
+    def _start_state(self, start: jax.Array) -> tuple[mjx.Data, jax.Array]:
+        data = self._data0.replace(qpos=start.astype(self._data0.qpos.dtype))
         return data, self._observe(data, jnp.zeros((), jnp.int32))
+
+    def _reset_physics(self, rng: jax.Array) -> tuple[mjx.Data, jax.Array]:
+        return self._start_state(self.sample_start(rng))
 
     def _physics_step(
         self, data: mjx.Data, action: jax.Array, steps: jax.Array
@@ -297,5 +321,12 @@ class PointMaze(GoalEnv):
     def reset(self, rng: jax.Array) -> State:
         """Initial state with a baseline goal kept away from this episode's start cell."""
         rng_physics, rng_goal = jax.random.split(rng)
+        # the same start as `_initial_state` draws from rng_physics
         goal = self.sample_goal(rng_goal, start=self.sample_start(rng_physics))
         return self._initial_state(rng_physics, goal)
+
+    def reset_with_goal(self, rng: jax.Array, goal: jax.Array) -> State:
+        """Initial state pursuing `goal`, from a start cell kept away from it."""
+        data, obs = self._start_state(self.sample_start(rng, goal))
+        state = self._initial_state(rng, goal)
+        return state.replace(pipeline_state=data, obs=obs)

@@ -28,15 +28,22 @@ class ConfigError(ValueError):
 class SACConfig:
     hidden: tuple[int, ...] = (256, 256)
     batch_size: int = 256
-    learning_rate: float = 3e-4
+    #: the paper's tuned SAC rates were 8e-4 to 1e-3
+    learning_rate: float = 1e-3
     gamma: float = 0.99
     tau: float = 0.005
-    init_temperature: float = 1.0
+    #: 0.1 rather than 1: with ~10^4 updates in a 150k-step run, a temperature starting
+    #: at 1 is still too high to let the policy become precise when the run ends
+    init_temperature: float = 0.1
     learn_temperature: bool = True
     #: None: -|A|
     target_entropy: float | None = None
     #: env steps (per env) of uniformly random actions before the policy acts and learns
-    warmup_steps: int = 1000
+    warmup_steps: int = 5000
+    #: env steps each warm-up random action is held. 1 gives i.i.d. uniform actions (as
+    #: SB3); they never hold the DC motor's speed for the 10 steps success needs, so no
+    #: episode (even relabelled) succeeds and SAC learns nothing
+    warmup_action_repeat: int = 50
     #: `gradient_steps` updates every `train_every` env steps (the paper tuned 6-16)
     train_every: int = 8
     gradient_steps: int = 1
@@ -46,8 +53,10 @@ class SACConfig:
 class ReplayConfig:
     #: transitions stored per seed (over all parallel envs)
     capacity: int = 1_000_000
-    #: fraction of each SAC batch relabelled with a future achieved goal (HER "future")
-    her_ratio: float = 0.0
+    #: fraction of each SAC batch relabelled with a future achieved goal (HER "future",
+    #: k = 4). On by default: under sparse rewards and a held success rule SAC without
+    #: it saw no reward in 150k DC-motor steps; set 0 for the paper's plain SAC
+    her_ratio: float = 0.8
 
 
 @dataclass(frozen=True)
@@ -327,6 +336,8 @@ def validate(config: TrainConfig) -> TrainConfig:
     require(sac.init_temperature > 0,
             f"sac.init_temperature must be > 0, got {sac.init_temperature}")
     require(sac.warmup_steps >= 0, f"sac.warmup_steps must be >= 0, got {sac.warmup_steps}")
+    require(sac.warmup_action_repeat > 0,
+            f"sac.warmup_action_repeat must be > 0, got {sac.warmup_action_repeat}")
     require(sac.train_every > 0, f"sac.train_every must be > 0, got {sac.train_every}")
     require(sac.gradient_steps > 0, f"sac.gradient_steps must be > 0, got {sac.gradient_steps}")
     require(0 <= replay.her_ratio <= 1,

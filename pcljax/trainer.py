@@ -50,6 +50,8 @@ class RunState(NamedTuple):
     curriculum: Any
     key: jax.Array
     episode_return: jax.Array  # [E]
+    #: the warm-up's current random action per env (held for `warmup_action_repeat`)
+    warmup_action: jax.Array  # [E, A]
 
 
 class TrainState(NamedTuple):
@@ -223,7 +225,8 @@ class Trainer:
         env_state = jax.vmap(self.env.set_goal)(env_state, goals)
         replay = rb.init(self.capacity_per_env, E, self.obs_size, self.env.action_size,
                          self.env.goal_size)
-        return RunState(env_state, sac_state, replay, curriculum, key, jnp.zeros(E))
+        return RunState(env_state, sac_state, replay, curriculum, key, jnp.zeros(E),
+                        jnp.zeros((E, self.env.action_size)))
 
     def init(self, keys: jax.Array, hp: dict) -> TrainState:
         """K fresh runs from K keys and hyperparameters with a leading axis K."""
@@ -232,21 +235,27 @@ class Trainer:
 
     # ---------------------------------------------------------------- iteration
     def _act(self, run: RunState, key: jax.Array, random_phase: jax.Array):
-        x = jnp.concatenate([run.env_state.obs, run.env_state.info["goal"]], axis=-1)
-        policy_action, _ = self.sac.sample_action(run.sac.actor_params, x, key)
-        random_action = jax.random.uniform(key, policy_action.shape, minval=-1.0, maxval=1.0)
-        return jnp.where(random_phase, random_action, policy_action)
+        """Policy sample, or in the warm-up a uniform random action redrawn every
+        `warmup_action_repeat` steps of the episode; returns (action, held action)."""
+        policy_key, random_key = jax.random.split(key)
+        state = run.env_state
+        x = jnp.concatenate([state.obs, state.info["goal"]], axis=-1)
+        policy_action, _ = self.sac.sample_action(run.sac.actor_params, x, policy_key)
+        redraw = state.info["steps"] % self.config.sac.warmup_action_repeat == 0
+        fresh = jax.random.uniform(random_key, policy_action.shape, minval=-1.0, maxval=1.0)
+        held = jnp.where(redraw[:, None], fresh, run.warmup_action)
+        return jnp.where(random_phase, held, policy_action), held
 
     def _step_run(self, run: RunState, key: jax.Array, random_phase: jax.Array):
         """Act, step the envs and store the transitions of one run."""
         state = run.env_state
-        action = self._act(run, key, random_phase)
+        action, held = self._act(run, key, random_phase)
         next_state = jax.vmap(self.env.step)(state, action)
         replay = rb.add(run.replay, state.obs, action, next_state.reward, next_state.obs,
                         next_state.info["success"], state.info["goal"], next_state.done)
         episode_return = run.episode_return + next_state.reward
         return run._replace(env_state=next_state, replay=replay,
-                            episode_return=episode_return)
+                            episode_return=episode_return, warmup_action=held)
 
     def _episode_boundary(self, run: RunState, key: jax.Array, hp: dict):
         """Record the outcomes of finished episodes, reset those envs, pick new goals."""

@@ -1,8 +1,9 @@
 """Checks of the MJX point maze: layouts, sampling, the success rule, and the physics
 against native MuJoCo and against gymnasium-robotics' own PointMaze.
 
-Measured tolerances (float32 MJX vs float64 native, 300-step rollouts) are asserted
-with some headroom; the numbers are in the assert messages.
+The physics tolerances (float32 MJX vs float64 native MuJoCo, 300-step rollouts) are
+asserted with headroom over the values measured, which are noted beside each assert;
+`pytest -s` prints the values of a run.
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ def starts_of(env: PointMaze, n: int, seed: int) -> np.ndarray:
 def test_square21_layout():
     cells = parse_layout(SQUARE_21X21)
     assert len(SQUARE_21X21) == 21 and all(len(row) == 21 for row in SQUARE_21X21)
-    assert len(cells.goals) == 72 and 72 * 4 == 288
+    assert len(cells.goals) == 72
     assert cells.resets.tolist() == [[10, 10]]
     assert len(cells.free) == 19 * 19 and len(cells.walls) == 4 * 20
     ring = {(i, j) for i, j in cells.goals.tolist()}
@@ -133,6 +134,7 @@ def test_square21_layout():
     env = PointMaze("square21")
     np.testing.assert_allclose(env.reset_centres, [[0.0, 0.0]])
     assert env.eval_goals().shape == (72, 2) and env.episode_length == 600
+    assert len(env.eval_goals()) * env.eval_attempts == 288  # the paper's attempts
 
 
 def test_bidirectional_layout():
@@ -312,8 +314,9 @@ def test_mjx_matches_native_mujoco(u_maze, medium_maze):
         native_xy = native_rollout(env.mj_model, starts, actions)
         err = np.abs(mjx_xy - native_xy).max(axis=(1, 2))
         print(env.maze_name, "native: max |dx| per rollout", np.round(err, 6))
-        # measured: scripted <= 2e-5 m; random: median 5e-5 m, worst 1.2e-2 m (float32
-        # rounding amplified where the ball glances off a convex wall corner)
+        # measured: scripted 3e-6 m (U), 1.1e-4 m (medium); random: median ~5e-5 m,
+        # worst 5.1e-4 m here and up to 1.2e-2 m for other seeds (float32 rounding
+        # amplified where the ball glances off a convex wall corner)
         assert err[0] < 1e-3, f"{env.maze_name}: scripted error {err[0]:.2e} m"
         assert np.median(err) < 1e-3, f"{env.maze_name}: errors {np.round(err, 5)}"
         assert err.max() < 3e-2, f"{env.maze_name}: errors {np.round(err, 5)}"
@@ -355,7 +358,7 @@ def test_random_full_force_stress_no_ball_inside_a_wall(medium_maze):
 
     depth = np.asarray(stress(jax.random.key(6)))  # [T, n]
     print("stress: deepest", depth.max(), "final", depth[-1].max())
-    # measured: deepest 0.052 m (one step at 5 m/s), back under 1 cm within 6 steps
+    # measured: deepest 0.050 m (one step at 5 m/s), back under 1 cm within 6 steps
     assert depth.max() < ONE_STEP_TRAVEL, f"deepest {depth.max():.4f} m"
     run = np.zeros(n)
     longest = 0
@@ -404,7 +407,8 @@ def test_matches_gymnasium_robotics_without_margin(u_maze, gymnasium_u_maze):
 
 
 def test_matches_gymnasium_robotics_as_shipped(u_maze, gymnasium_u_maze):
-    """With their margin 0.002 the ball rests ~4 mm apart along a wall."""
+    """As shipped (geom margin 0.002) their ball rests ~4 mm further off a wall than
+    ours; the two paths then part at the first convex corner (step ~204 here)."""
     env, rollout = u_maze
     start = np.array([[-1.0, 1.0]])
     actions = scripted_actions()[None]
