@@ -64,31 +64,32 @@ def read_metrics(path: str | Path) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def _unkey(tree: Any) -> Any:
-    """Typed PRNG keys as their raw uint32 data (serialisable)."""
-    def convert(leaf):
-        if isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-            return jax.random.key_data(leaf)
-        return leaf
-
-    return jax.tree.map(convert, tree)
+def _is_key(leaf: Any) -> bool:
+    return isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
 
 
 def save_checkpoint(path: Path, state: Any) -> None:
-    """Write the full training state (atomically: temp file, then rename)."""
-    data = flax.serialization.to_bytes(jax.device_get(_unkey(state)))
+    """Write the full training state (atomically: temp file, then rename).
+
+    Stored as the flat list of leaves (typed PRNG keys as their raw data), so any
+    pytree — brax/MJX states included — round-trips into a template of its structure.
+    """
+    leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(state)]
+    payload = {"leaves": {str(i): np.asarray(x) for i, x in enumerate(jax.device_get(leaves))}}
     tmp = path / (CHECKPOINT_FILE + ".tmp")
-    tmp.write_bytes(data)
+    tmp.write_bytes(flax.serialization.msgpack_serialize(payload))
     tmp.replace(path / CHECKPOINT_FILE)
 
 
 def load_checkpoint(path: Path, template: Any) -> Any:
     """Restore a state saved by `save_checkpoint` into the structure of `template`."""
-    raw = flax.serialization.from_bytes(_unkey(template), (path / CHECKPOINT_FILE).read_bytes())
-
-    def rekey(t, r):
-        if isinstance(t, jax.Array) and jax.dtypes.issubdtype(t.dtype, jax.dtypes.prng_key):
-            return jax.random.wrap_key_data(r)
-        return r
-
-    return jax.tree.map(rekey, template, raw)
+    payload = flax.serialization.msgpack_restore((path / CHECKPOINT_FILE).read_bytes())
+    leaves, treedef = jax.tree.flatten(template)
+    restored = [payload["leaves"].get(str(i)) for i in range(len(leaves))]
+    shapes = [np.shape(jax.random.key_data(t) if _is_key(t) else t) for t in leaves]
+    if len(payload["leaves"]) != len(leaves) or any(
+            r is None or r.shape != shape for r, shape in zip(restored, shapes, strict=True)):
+        raise RunDirError(f"checkpoint in {path} does not match this configuration")
+    restored = [jax.random.wrap_key_data(r) if _is_key(t) else r
+                for t, r in zip(leaves, restored, strict=True)]
+    return jax.tree.unflatten(treedef, restored)

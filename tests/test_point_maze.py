@@ -417,3 +417,27 @@ def test_matches_gymnasium_robotics_as_shipped(u_maze, gymnasium_u_maze):
     err = np.abs(ours - theirs).max(axis=1)
     print("gymnasium-robotics as shipped: first 200 steps", err[:200].max(), "all", err.max())
     assert err[:200].max() < 5e-3, f"first 200 steps: {err[:200].max():.2e} m (measured 4.0e-3)"
+
+
+def test_maze_trains_end_to_end_and_checkpoints(tmp_path):
+    """The full PCL loop on the 21x21 maze, two seeds, tiny networks."""
+    from pcljax import io
+    from pcljax.config import resolve
+    from pcljax.trainer import make_train, stack_hyperparameters
+
+    config = resolve(env="point_maze/square21", curriculum="pcl", steps=600, seeds=2,
+                     overrides=["eval_every=300", "sac.hidden=[16]", "pcl.mdn.hidden=[16]",
+                                "sac.warmup_steps=200", "sac.batch_size=32",
+                                "pcl.mdn.batch_size=32", "pcl.num_samples=64",
+                                "pcl.warmup_episodes=0", "replay.capacity=2000",
+                                "env_options.episode_length=100"])
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    keys = jax.vmap(jax.random.key)(jnp.arange(2))
+    state, metrics = jax.jit(trainer.train)(keys, hp)
+    assert metrics["coverage"].shape == (2, 2)
+    assert np.all(np.isfinite(metrics["mdn_loss"])) and np.all(np.isfinite(metrics["critic_loss"]))
+    io.save_checkpoint(tmp_path, state)
+    restored = io.load_checkpoint(tmp_path, state)
+    np.testing.assert_array_equal(np.asarray(restored.runs.env_state.obs),
+                                  np.asarray(state.runs.env_state.obs))
