@@ -71,6 +71,27 @@ def train(
     run(cfg, out, overwrite=overwrite, progress=progress)
 
 
+@app.command()
+def plot(
+    runs: Annotated[list[Path], typer.Argument(help="Run folders to draw (overlaid).")],
+    out: Annotated[Path | None, typer.Option(help="Folder for the figures (default: the "
+                                             "first run folder).")] = None,
+) -> None:
+    """Draw coverage curves (runs overlaid) and each run's chosen goals, PNG and PDF."""
+    from pcljax import io, plots
+
+    for run in runs:
+        if not (run / io.METRICS_FILE).is_file():
+            fail(f"{run} has no {io.METRICS_FILE}: not a run folder")
+    out = out or runs[0]
+    out.mkdir(parents=True, exist_ok=True)
+    written = plots.plot_coverage(runs, out)
+    for run in runs:
+        written += plots.plot_goals(run, run)
+    for path in written:
+        typer.echo(str(path))
+
+
 def main() -> None:
     """Console-script entry point."""
     sys.exit(app())

@@ -96,6 +96,10 @@ def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
                 f"{record['env_steps_per_s']:.0f} env steps/s"
             )
     io.save_checkpoint(out, state)
+    from pcljax import plots
+
+    plots.plot_coverage([out], out)
+    plots.plot_goals(out, out)
     total = step * config.seeds
     console.print(
         f"done: {total} env steps in {train_seconds:.1f} s "

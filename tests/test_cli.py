@@ -78,6 +78,13 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
         assert len(r["coverage"]) == 2 and r["env_steps_per_s"] > 0
         assert len(r["chosen_goals"]) == 2
     assert (out / "checkpoint.msgpack").stat().st_size > 0
+    assert (out / "coverage.png").stat().st_size > 0 and (out / "goals.pdf").exists()
+    figures = tmp_path / "figures"
+    drawn = runner.invoke(app, ["plot", str(out), str(out), "--out", str(figures)])
+    assert drawn.exit_code == 0, drawn.output
+    assert (figures / "coverage.pdf").exists()
+    not_a_run = runner.invoke(app, ["plot", str(tmp_path)])
+    assert not_a_run.exit_code == 2 and "not a run folder" in not_a_run.stderr
     again = runner.invoke(app, ["train", "--steps", "800", "--out", str(out), "--config",
                                 str(config), "--no-progress", "--overwrite", *sets])
     assert again.exit_code == 0, again.output
