@@ -3,6 +3,7 @@ cost of one PCL goal proposal and one MDN update.
 
     python benchmarks/train_throughput.py            # DC motor, default + paper-like
     python benchmarks/train_throughput.py --quick    # fewer steps per measurement
+    python benchmarks/train_throughput.py --env point_maze/square21 --configs default
 
 Every row of a table is measured in the same process, so ratios between rows compare
 like with like. Nothing else should run on the machine meanwhile.
@@ -25,9 +26,10 @@ PAPER_LIKE = ["sac.hidden=[400, 600, 600]", "sac.batch_size=900", "sac.train_eve
 CONFIGS = {"default": [], "paper-like": PAPER_LIKE}
 
 
-def loop_throughput(curriculum: str, overrides: list[str], seeds: int, steps: int) -> dict:
+def loop_throughput(env: str, curriculum: str, overrides: list[str], seeds: int,
+                    steps: int) -> dict:
     """Aggregate env steps/s of `steps` loop steps per run after a warm-up chunk."""
-    config = resolve(curriculum=curriculum, seeds=seeds, steps=2 * steps, overrides=[
+    config = resolve(env=env, curriculum=curriculum, seeds=seeds, steps=2 * steps, overrides=[
         *overrides, f"eval_every={steps}", "sac.warmup_steps=0", "pcl.warmup_episodes=0"])
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
@@ -46,9 +48,10 @@ def loop_throughput(curriculum: str, overrides: list[str], seeds: int, steps: in
     return {"steps_per_s": seeds * steps / seconds, "compile_s": compile_s}
 
 
-def proposal_and_mdn_cost(overrides: list[str], repeats: int = 50) -> dict:
-    """Seconds per goal proposal (M = 1000) and per MDN update, one run."""
-    config = resolve(curriculum="pcl", seeds=1, overrides=[*overrides, "pcl.num_samples=1000"])
+def proposal_and_mdn_cost(env: str, overrides: list[str], repeats: int = 50) -> dict:
+    """Milliseconds per goal proposal (M = 1000) and per MDN update, one run."""
+    config = resolve(env=env, curriculum="pcl", seeds=1,
+                     overrides=[*overrides, "pcl.num_samples=1000"])
     trainer = make_train(config)
     hp = jax.tree.map(lambda v: v[0], stack_hyperparameters(config))
     run = jax.tree.map(lambda a: a[0], trainer.init(jax.random.split(jax.random.key(0), 1),
@@ -72,13 +75,14 @@ def proposal_and_mdn_cost(overrides: list[str], repeats: int = 50) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps per measurement")
+    parser.add_argument("--env", default="dc_motor")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 4])
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     parser.add_argument("--curricula", nargs="+", default=["uniform", "pcl"],
                         choices=["uniform", "pcl"])
     args = parser.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"jax {jax.__version__} on {jax.devices()[0].platform}\n")
+          f"jax {jax.__version__} on {jax.devices()[0].platform}; env {args.env}\n")
     print("| config | curriculum | seeds | env steps/s (all seeds) | per seed | compile s |")
     print("| --- | --- | --- | --- | --- | --- |")
     for name in args.configs:
@@ -87,13 +91,13 @@ def main() -> None:
             2000 if args.quick else 8000)
         for curriculum in args.curricula:
             for seeds in args.seeds:
-                r = loop_throughput(curriculum, overrides, seeds, steps)
+                r = loop_throughput(args.env, curriculum, overrides, seeds, steps)
                 print(f"| {name} | {curriculum} | {seeds} | {r['steps_per_s']:.0f} | "
                       f"{r['steps_per_s'] / seeds:.0f} | {r['compile_s']:.1f} |", flush=True)
     print("\n| config | goal proposal (M = 1000) ms | MDN update ms |")
     print("| --- | --- | --- |")
     for name in args.configs:
-        t = proposal_and_mdn_cost(CONFIGS[name])
+        t = proposal_and_mdn_cost(args.env, CONFIGS[name])
         print(f"| {name} | {t['proposal_ms']:.2f} | {t['mdn_update_ms']:.2f} |", flush=True)
 
 
