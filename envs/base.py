@@ -101,6 +101,11 @@ class GoalEnv(Env, abc.ABC):
             rng, (self.goal_size,), minval=self.goal_low, maxval=self.goal_high
         )
 
+    def suggested_target_entropy(self) -> float:
+        """Policy entropy an entropy-regularised agent (SAC) should aim for: the usual
+        -|A| unless the task needs more precise actions than that allows."""
+        return -float(self.action_size)
+
     def goal_reached(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
         """Whether an achieved goal is within tolerance of the goal (one step).
 

@@ -121,6 +121,18 @@ class DCMotor(GoalEnv):
     def achieved_goal(self, obs: jax.Array) -> jax.Array:
         return obs[..., :1]
 
+    def suggested_target_entropy(self) -> float:
+        """Entropy of a Gaussian action noise of std tol / 3 (in normalised volts).
+
+        The steady speed is the action (w / w_max = V / Vmax), so holding the speed within
+        the tolerance for 10 steps needs action noise well inside it. SAC's usual -|A|
+        keeps the pre-squash std near 0.09: at tol 0.001 no episode of the policy (and no
+        relabelled one) then succeeds. log(std) + log(2 pi e) / 2 is -6.6 at tol 0.001,
+        -3.4 at tol 0.025 (the tanh squash adds ~0 near the centre).
+        """
+        std = self.success_tolerance / 3
+        return float(np.log(std) + 0.5 * np.log(2 * np.pi * np.e))
+
     def eval_goals(self) -> np.ndarray:
         """-1.0, -0.8, ..., 0.8: the authors' evaluator's goal set."""
         return (np.arange(-5, 5) / 5).astype(np.float32)[:, None]

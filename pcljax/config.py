@@ -36,7 +36,7 @@ class SACConfig:
     #: at 1 is still too high to let the policy become precise when the run ends
     init_temperature: float = 0.1
     learn_temperature: bool = True
-    #: None: -|A|
+    #: None: the env's suggestion (-|A| for most; the DC motor asks for precise actions)
     target_entropy: float | None = None
     #: env steps (per env) of uniformly random actions before the policy acts and learns
     warmup_steps: int = 5000

@@ -115,8 +115,10 @@ class Trainer:
                 f"({env.episode_length} steps) per env"
             )
         self.obs_size = int(env.observation_size)
+        target_entropy = (env.suggested_target_entropy() if sac_cfg.target_entropy is None
+                          else sac_cfg.target_entropy)
         self.sac = SAC(self.obs_size, env.goal_size, env.action_size, sac_cfg.hidden,
-                       sac_cfg.learn_temperature, sac_cfg.target_entropy)
+                       sac_cfg.learn_temperature, target_entropy)
         self.curriculum = make_curriculum(config, env)
         self.train_period, self.updates_per_call = schedule(
             sac_cfg.train_every, E, "sac.train_every")

@@ -123,3 +123,11 @@ def test_bad_options_are_refused(options, message):
 def test_unknown_env_is_refused():
     with pytest.raises(ValueError, match="unknown environment"):
         envs.make("no_such_env")
+
+
+def test_suggested_target_entropy_matches_the_gaussian_entropy():
+    from scipy.stats import norm
+
+    for tol in (0.001, 0.025):
+        motor = envs.make("dc_motor", success_tolerance=tol)
+        assert motor.suggested_target_entropy() == pytest.approx(norm(0, tol / 3).entropy())
