@@ -33,7 +33,8 @@ def train(
     seeds: Annotated[int | None, typer.Option(help="Runs with seeds seed..seed+K-1.")] = None,
     seed: Annotated[int | None, typer.Option(help="First seed.")] = None,
     num_envs: Annotated[int | None, typer.Option(help="Parallel envs per run.")] = None,
-    out: Annotated[Path | None, typer.Option(help="Run folder (default runs/<env>-<curriculum>-<time>).")] = None,  # noqa: E501
+    out: Annotated[Path | None, typer.Option(
+        help="Run folder (default runs/<env>-<curriculum>-<time>).")] = None,
     config: Annotated[Path | None, typer.Option(help="TOML or JSON config file.")] = None,
     strategy: Annotated[str | None, typer.Option(
         help="PCL selection strategy: uniform, weighted or multiweighted.")] = None,

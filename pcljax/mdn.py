@@ -108,9 +108,9 @@ def log_box_probability(mixture: Mixture, goal: jax.Array, half_width: jax.Array
 def sample(mixture: Mixture, key: jax.Array) -> jax.Array:
     """One goal per batch element: component j ~ Cat(phi), then g ~ N(mu_j, sigma_j)."""
     component_key, noise_key = jax.random.split(key)
-    j = jax.random.categorical(component_key, mixture.logits)
-    pick = lambda a: jnp.take_along_axis(a, j[..., None, None], axis=-2)[..., 0, :]  # noqa: E731
-    mean, scale = pick(mixture.means), pick(mixture.scales)
+    j = jax.random.categorical(component_key, mixture.logits)[..., None, None]
+    mean = jnp.take_along_axis(mixture.means, j, axis=-2)[..., 0, :]
+    scale = jnp.take_along_axis(mixture.scales, j, axis=-2)[..., 0, :]
     return mean + scale * jax.random.normal(noise_key, mean.shape)
 
 
