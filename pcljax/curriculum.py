@@ -15,7 +15,6 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from envs.base import GoalEnv
 
@@ -56,7 +55,3 @@ class UniformCurriculum(Curriculum):
 
     def propose(self, state, key, s0, policy, hp):
         return state, self.env.sample_goal(key), {}
-
-
-def zeros_like_tree(tree: Any) -> Any:
-    return jax.tree.map(jnp.zeros_like, tree)
