@@ -46,10 +46,9 @@ class PCLState(NamedTuple):
     recent_goals: jax.Array  # [R, G]
     recent_count: jax.Array  # int32, goals written so far
     outcomes: jax.Array  # [N] ring of 0/1 episode outcomes
-    outcome_count: jax.Array  # int32
+    outcome_count: jax.Array  # int32, finished episodes (also gates the warm-up)
     q_lower: jax.Array
     q_upper: jax.Array
-    episodes: jax.Array  # int32, finished episodes (for the warm-up)
 
 
 # ------------------------------------------------------------ pure building blocks
@@ -136,7 +135,6 @@ class PCLCurriculum(Curriculum):
             outcome_count=jnp.zeros((), jnp.int32),
             q_lower=jnp.asarray(hp["pcl"]["q_lower"], jnp.float32),
             q_upper=jnp.asarray(hp["pcl"]["q_upper"], jnp.float32),
-            episodes=jnp.zeros((), jnp.int32),
         )
 
     def diagnostics_template(self):
@@ -189,7 +187,7 @@ class PCLCurriculum(Curriculum):
             weights = multiweighted_score(p, p_old, novelty(goals, state.recent_goals,
                                                              recent_valid), hpp)
         index = jax.random.categorical(pick_key, selection_logits(weights, mask))
-        warm = state.episodes < c.warmup_episodes
+        warm = state.outcome_count < c.warmup_episodes
         goal = jnp.where(warm, self.env.sample_goal(warm_key), goals[index])
         R = state.recent_goals.shape[0]
         state = state._replace(
@@ -211,8 +209,7 @@ class PCLCurriculum(Curriculum):
         N = state.outcomes.shape[0]
         outcomes = state.outcomes.at[state.outcome_count % N].set(success.astype(jnp.float32))
         count = state.outcome_count + 1
-        state = state._replace(outcomes=outcomes, outcome_count=count,
-                               episodes=state.episodes + 1)
+        state = state._replace(outcomes=outcomes, outcome_count=count)
         if self.config.adaptive_quantiles:
             q_lower, q_upper = adapt_quantiles(state.q_lower, state.q_upper, outcomes, count,
                                                hp["pcl"])
