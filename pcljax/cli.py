@@ -66,10 +66,10 @@ def train(
                 f"{time.strftime('%Y%m%d-%H%M%S')}"
         io.prepare_run_dir(out, overwrite)
         from pcljax.trainer import make_train
-        make_train(cfg)  # refuse an unknown env/curriculum or bad option before writing
+        trainer = make_train(cfg)  # refuses an unknown env/curriculum before writing
     except (ConfigError, io.RunDirError, ValueError) as error:
         fail(str(error))
-    run(cfg, out, overwrite=overwrite, progress=progress)
+    run(cfg, out, overwrite=overwrite, progress=progress, trainer=trainer)
 
 
 @app.command()

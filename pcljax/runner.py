@@ -43,11 +43,14 @@ def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict
 
 
 def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
-        console: Console | None = None, progress: bool = True) -> list[dict]:
-    """Train `config.seeds` runs into folder `out`; return the metric records."""
+        console: Console | None = None, progress: bool = True,
+        trainer: Trainer | None = None) -> list[dict]:
+    """Train `config.seeds` runs into folder `out`; return the metric records.
+
+    `trainer`: an already built `make_train(config)`, to avoid building it twice."""
     console = console or Console(stderr=True)
     out = io.prepare_run_dir(out, overwrite)
-    trainer: Trainer = make_train(config)
+    trainer = trainer or make_train(config)
     io.create_run_dir(out, config, overwrite)
     hp = shard_runs(stack_hyperparameters(config), config.seeds)
     keys = shard_runs(run_keys(config), config.seeds)
