@@ -291,12 +291,8 @@ class Trainer:
         def boundary(runs):
             return jax.vmap(self._episode_boundary)(runs, keys[:, 2], hp)
 
-        def no_boundary(runs):
-            shapes = jax.eval_shape(boundary, runs)[1]
-            return runs, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-
-        runs, episode = jax.lax.cond(jnp.any(runs.env_state.done > 0), boundary,
-                                     no_boundary, runs)
+        # outcomes are masked by `done`, so a step without a boundary reports zeros
+        runs, episode = self._maybe(jnp.any(runs.env_state.done > 0), boundary, runs, fill=0)
 
         learning = env_steps >= self.learning_starts
 
@@ -317,12 +313,12 @@ class Trainer:
         return TrainState(runs, env_steps), metrics
 
     @staticmethod
-    def _maybe(predicate: jax.Array, fn, runs: RunState):
-        """`fn(runs)` under a real branch; metrics are NaN when it did not run."""
+    def _maybe(predicate: jax.Array, fn, runs: RunState, fill: float = jnp.nan):
+        """`fn(runs)` under a real branch; its metrics are `fill` when it did not run."""
         shapes = jax.eval_shape(fn, runs)[1]
 
         def skip(runs):
-            return runs, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
+            return runs, jax.tree.map(lambda s: jnp.full(s.shape, fill, s.dtype), shapes)
 
         return jax.lax.cond(predicate, fn, skip, runs)
 
