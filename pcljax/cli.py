@@ -5,6 +5,7 @@ Every refusal is one line on stderr and exit status 2, with nothing written.
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -43,6 +44,10 @@ def train(
     overrides: Annotated[list[str] | None, typer.Option(
         "--set", help="Override any config field: --set sac.learning_rate=1e-3 (repeatable).")
     ] = None,
+    vary: Annotated[list[str] | None, typer.Option(
+        help="Vary a traced hyperparameter across runs, all in one compiled program: "
+             "--vary sac.learning_rate=1e-3,3e-4 (repeatable; runs = seeds x combinations)."
+    )] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace a non-empty run folder.")] = False,
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
@@ -54,6 +59,13 @@ def train(
     from pcljax.runner import run
 
     overrides = list(overrides or [])
+    for item in vary or []:
+        name, _, values = item.partition("=")
+        try:
+            numbers = [float(v) for v in values.split(",")]
+        except ValueError:
+            fail(f"--vary {item!r}: expected NAME=V1,V2,... with numbers")
+        overrides.append(f"vary.{name.strip()}={json.dumps(numbers)}")
     if strategy is not None:
         overrides.insert(0, f"pcl.strategy={strategy}")
     if adaptive_quantiles is not None:

@@ -9,7 +9,9 @@ and be vmapped together.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
+import math
 import tomllib
 import types
 import typing
@@ -140,6 +142,14 @@ class TrainConfig:
     sac: SACConfig = field(default_factory=SACConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     pcl: PCLConfig = field(default_factory=PCLConfig)
+    #: traced hyperparameters to vary across runs, e.g. {"sac.learning_rate": [1e-3, 3e-4]}:
+    #: every combination x `seeds` runs, all in one compiled program (see `variants`)
+    vary: dict = field(default_factory=dict)
+
+    @property
+    def runs(self) -> int:
+        """Runs in the batch: seeds x the combinations of `vary`."""
+        return self.seeds * math.prod(len(values) for values in self.vary.values())
 
 
 #: dotted names of the values that enter the compiled program as traced arrays
@@ -182,6 +192,20 @@ def hyperparameters(config: TrainConfig) -> dict[str, dict[str, jnp.ndarray]]:
         *section, key = name.split(".")
         groups.setdefault(section[-1], {})[key] = jnp.float32(get(config, name))
     return groups
+
+
+def variants(config: TrainConfig) -> list[tuple[dict, TrainConfig]]:
+    """Every combination of `config.vary` (in the order given, the last name fastest) as
+    (its values by name, the config with them set and nothing left to vary)."""
+    names = list(config.vary)
+    base = to_dict(config)
+    base["vary"] = {}
+    out = []
+    for values in itertools.product(*(config.vary[name] for name in names)):
+        setting = dict(zip(names, values, strict=True))
+        data = apply_overrides(base, [f"{k}={json.dumps(v)}" for k, v in setting.items()])
+        out.append((setting, validate(from_dict(data))))
+    return out
 
 
 # ------------------------------------------------------------------- conversion
@@ -293,10 +317,8 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
         cls, node = TrainConfig, data
         for depth, part in enumerate(parts):
             last = depth == len(parts) - 1
-            if cls is dict:
-                if not last:
-                    raise ConfigError(f"unknown config key {key!r}")
-                node[part] = _parse_literal(raw)
+            if cls is dict:  # free-form keys: the rest of the dotted name is the key
+                node[".".join(parts[depth:])] = _parse_literal(raw)
                 break
             types_ = _field_types(cls)
             if part not in types_:
@@ -391,6 +413,15 @@ def validate(config: TrainConfig) -> TrainConfig:
     for name in ("lambda1", "lambda2", "lambda3"):
         require(getattr(mdn, name) >= 0, f"pcl.mdn.{name} must be >= 0")
     require(mdn.kl_samples > 0, f"pcl.mdn.kl_samples must be > 0, got {mdn.kl_samples}")
+    for name, values in config.vary.items():
+        require(name in TRACED, f"vary: {name!r} is not a traced hyperparameter; "
+                f"choose from {', '.join(TRACED)}")
+        require(isinstance(values, list) and len(values) > 0
+                and all(isinstance(v, int | float) and not isinstance(v, bool)
+                        for v in values),
+                f"vary.{name}: expected a non-empty list of numbers, got {values!r}")
+    if config.vary:
+        variants(config)  # each combination must be a valid config on its own
     return config
 
 

@@ -20,6 +20,8 @@ from pcljax.config import TrainConfig, to_dict
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINT_FILE = "checkpoint.msgpack"
+#: one entry per run: its index, seed and values of the varied hyperparameters
+RUNS_FILE = "runs.json"
 
 
 class RunDirError(ValueError):
@@ -36,12 +38,22 @@ def prepare_run_dir(path: str | Path, overwrite: bool = False) -> Path:
     return path
 
 
-def create_run_dir(path: Path, config: TrainConfig, overwrite: bool = False) -> None:
-    """Create the folder (emptying it if `overwrite`) and write the resolved config."""
+def create_run_dir(path: Path, config: TrainConfig, overwrite: bool = False,
+                   runs: list[dict] | None = None) -> None:
+    """Create the folder (emptying it if `overwrite`), write the resolved config and
+    the table of runs."""
     if overwrite and path.is_dir():
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
     (path / CONFIG_FILE).write_text(json.dumps(to_dict(config), indent=2) + "\n")
+    if runs is not None:
+        (path / RUNS_FILE).write_text(json.dumps(runs, indent=2) + "\n")
+
+
+def read_runs(path: str | Path) -> list[dict] | None:
+    """The table of runs of a run folder (None for a folder written without one)."""
+    file = Path(path) / RUNS_FILE
+    return json.loads(file.read_text()) if file.exists() else None
 
 
 def to_jsonable(value: Any) -> Any:

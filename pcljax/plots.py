@@ -34,13 +34,30 @@ def run_label(run: Path) -> str:
     return f"{run.name}: {label}"
 
 
+def coverage_groups(run: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(label, steps, coverage [N, seeds]) for each hyperparameter variant of a run
+    folder's batch (one group when nothing was varied)."""
+    steps, coverage = coverage_curves(run)
+    label = run_label(run)
+    table = io.read_runs(run)
+    if not table or not table[0]["vary"]:
+        return [(label, steps, coverage)]
+    members: dict[str, list[int]] = {}
+    for entry in table:
+        setting = ", ".join(f"{name}={value:g}" for name, value in entry["vary"].items())
+        members.setdefault(setting, []).append(entry["run"])
+    return [(f"{label} {setting}", steps, coverage[:, runs])
+            for setting, runs in members.items()]
+
+
 def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Path]:
-    """Coverage vs env steps: each run's mean with its min-max band (and seeds)."""
+    """Coverage vs env steps: each run's (or variant's) mean with its min-max band over
+    seeds, and each seed's own curve."""
     fig, ax = plt.subplots(figsize=(6.4, 4))
-    for color, run in zip(plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4, runs,
-                          strict=False):
-        steps, coverage = coverage_curves(run)
-        ax.plot(steps, coverage.mean(axis=1), color=color, label=run_label(run))
+    groups = [group for run in runs for group in coverage_groups(run)]
+    for color, (label, steps, coverage) in zip(
+            plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4, groups, strict=False):
+        ax.plot(steps, coverage.mean(axis=1), color=color, label=label)
         ax.fill_between(steps, coverage.min(axis=1), coverage.max(axis=1), color=color,
                         alpha=0.2)
         if per_seed:

@@ -13,16 +13,30 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from pcljax import io
 from pcljax import replay as rb
-from pcljax.config import TrainConfig
+from pcljax.config import TrainConfig, variants
 from pcljax.trainer import Trainer, make_train, shard_runs, stack_hyperparameters
 
 #: summaries logged per evaluation as one value per run
 PER_RUN = ("coverage", "episodes", "train_success_rate", "train_return")
 
 
+def run_seeds(config: TrainConfig) -> np.ndarray:
+    """The seed of each run: config.seed, config.seed + 1, ... for every variant of
+    `config.vary` alike, so variants are compared on the same seeds."""
+    seeds = np.arange(config.seed, config.seed + config.seeds)
+    return np.tile(seeds, config.runs // config.seeds)
+
+
 def run_keys(config: TrainConfig) -> jax.Array:
-    """One key per run: seeds config.seed, config.seed + 1, ..."""
-    return jax.vmap(jax.random.key)(np.arange(config.seed, config.seed + config.seeds))
+    """One PRNG key per run, from `run_seeds`."""
+    return jax.vmap(jax.random.key)(run_seeds(config))
+
+
+def run_table(config: TrainConfig) -> list[dict]:
+    """What distinguishes each run: its seed and its values of the varied hyperparameters."""
+    settings = [setting for setting, _ in variants(config) for _ in range(config.seeds)]
+    return [{"run": r, "seed": int(seed), "vary": setting}
+            for r, (seed, setting) in enumerate(zip(run_seeds(config), settings, strict=True))]
 
 
 def chosen_goals(summary: dict) -> list[list]:
@@ -45,15 +59,17 @@ def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict
 def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
         console: Console | None = None, progress: bool = True,
         trainer: Trainer | None = None) -> list[dict]:
-    """Train `config.seeds` runs into folder `out`; return the metric records.
+    """Train `config.runs` runs (seeds x variants) into folder `out`; return the metric
+    records.
 
     `trainer`: an already built `make_train(config)`, to avoid building it twice."""
     console = console or Console(stderr=True)
     out = io.prepare_run_dir(out, overwrite)
     trainer = trainer or make_train(config)
-    io.create_run_dir(out, config, overwrite)
-    hp = shard_runs(stack_hyperparameters(config), config.seeds)
-    keys = shard_runs(run_keys(config), config.seeds)
+    io.create_run_dir(out, config, overwrite, run_table(config))
+    runs = config.runs
+    hp = shard_runs(stack_hyperparameters(config), runs)
+    keys = shard_runs(run_keys(config), runs)
 
     start = time.perf_counter()
     state = jax.jit(trainer.init)(keys, hp)
@@ -66,7 +82,7 @@ def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
     compile_seconds = time.perf_counter() - start
     replay_mb = rb.nbytes(state.runs.replay) / 2**20
     console.print(
-        f"[bold]pcljax[/] {config.env} / {config.curriculum}: {config.seeds} run(s) x "
+        f"[bold]pcljax[/] {config.env} / {config.curriculum}: {runs} run(s) x "
         f"{config.steps} env steps on {len(jax.local_devices())} device(s), "
         f"replay {replay_mb:.1f} MiB, "
         f"compiled in {compile_seconds:.1f} s -> {out}"
@@ -87,7 +103,7 @@ def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
             train_seconds += seconds
             chunk_steps = n * config.num_envs
             step += chunk_steps
-            record = metrics_record(summary, step, seconds, chunk_steps * config.seeds)
+            record = metrics_record(summary, step, seconds, chunk_steps * runs)
             records.append(record)
             io.append_metrics(out, record)
             coverage = " ".join(f"{c:.2f}" for c in record["coverage"])
@@ -103,10 +119,10 @@ def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
 
     plots.plot_coverage([out], out)
     plots.plot_goals(out, out)
-    total = step * config.seeds
+    total = step * runs
     console.print(
         f"done: {total} env steps in {train_seconds:.1f} s "
-        f"({total / train_seconds:.0f} env steps/s over {config.seeds} run(s)), "
+        f"({total / train_seconds:.0f} env steps/s over {runs} run(s)), "
         f"compile {compile_seconds:.1f} s; final coverage "
         f"{[round(c, 3) for c in records[-1]['coverage']]}"
     )

@@ -29,7 +29,7 @@ import numpy as np
 import envs
 from envs.base import GoalEnv, State
 from pcljax import replay as rb
-from pcljax.config import ConfigError, TrainConfig, hyperparameters
+from pcljax.config import ConfigError, TrainConfig, hyperparameters, variants
 from pcljax.curriculum import Curriculum, UniformCurriculum
 from pcljax.evaluate import make_evaluate
 from pcljax.pcl import PCLCurriculum
@@ -92,9 +92,13 @@ def where_tree(mask: jax.Array, new: Any, old: Any) -> Any:
 
 
 def stack_hyperparameters(config: TrainConfig, runs: int | None = None) -> dict:
-    """The config's traced hyperparameters broadcast to `runs` (default: seeds) runs."""
-    runs = config.seeds if runs is None else runs
-    return jax.tree.map(lambda v: jnp.full((runs,), v), hyperparameters(config))
+    """Traced hyperparameters with a leading run axis: by default `config.runs` runs,
+    variant-major (run r has variant r // seeds of `config.vary`); with `runs` given,
+    the config's own values broadcast to that many runs."""
+    if runs is not None:
+        return jax.tree.map(lambda v: jnp.full((runs,), v), hyperparameters(config))
+    per_variant = [hyperparameters(c) for _, c in variants(config)]
+    return jax.tree.map(lambda *v: jnp.repeat(jnp.stack(v), config.seeds), *per_variant)
 
 
 class Trainer:
@@ -323,14 +327,19 @@ class Trainer:
         return jax.lax.cond(predicate, fn, skip, runs)
 
     # -------------------------------------------------------------------- chunks
-    def chunk(self, state: TrainState, hp: dict, iterations: int):
-        """`iterations` loop iterations, then a coverage evaluation; returns summaries."""
+    def chunk(self, state: TrainState, hp: dict, iterations: int, evaluate: bool = True):
+        """`iterations` loop iterations, then (unless `evaluate` is False, which the
+        benchmarks use to time the loop alone) a coverage evaluation; returns summaries
+        (coverage NaN when not evaluated)."""
         state, trace = jax.lax.scan(lambda s, _: self._iteration(s, hp), state, None,
                                     length=iterations)
         runs = state.runs
         keys = jax.vmap(jax.random.split)(runs.key)
         runs = runs._replace(key=keys[:, 0])
-        success = jax.vmap(self.evaluate)(runs.sac.actor_params, keys[:, 1])
+        if evaluate:
+            success = jax.vmap(self.evaluate)(runs.sac.actor_params, keys[:, 1])
+        else:
+            success = jnp.full((keys.shape[0], 1), jnp.nan)
         return state._replace(runs=runs), summarise(trace, success)
 
     def chunk_sizes(self) -> list[int]:

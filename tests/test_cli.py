@@ -36,6 +36,9 @@ def refuse(runner, tmp_path, *args, match):
     (["--curriculum", "pcl", "--strategy", "greedy"], "pcl.strategy must be"),
     (["--set", "pcl.q_lower=0.9", "--set", "pcl.q_upper=0.5"], "must be below pcl.q_upper"),
     (["--set", "sac.batch_size=9999999"], "larger than replay.capacity"),
+    (["--vary", "sac.batch_size=1,2"], "not a traced hyperparameter"),
+    (["--vary", "sac.gamma=0.9,1.5"], "sac.gamma must be in [0, 1)"),
+    (["--vary", "sac.tau=fast"], "expected NAME=V1,V2,... with numbers"),
 ])
 def test_refusals(runner, tmp_path, args, match):
     refuse(runner, tmp_path, *args, match=match)
@@ -67,16 +70,21 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
     config.write_text("seeds = 2\n[sac]\ngamma = 0.95\n")
     sets = [a for o in tiny_overrides for a in ("--set", o)]
     result = runner.invoke(app, ["train", "--steps", "800", "--out", str(out), "--config",
-                                 str(config), "--no-progress", *sets])
+                                 str(config), "--no-progress", "--vary", "sac.tau=0.005,0.02",
+                                 *sets])
     assert result.exit_code == 0, result.output
     resolved = json.loads((out / "config.json").read_text())
     assert resolved["seeds"] == 2 and resolved["sac"]["gamma"] == 0.95
     assert resolved["sac"]["hidden"] == [32, 32]
+    assert resolved["vary"] == {"sac.tau": [0.005, 0.02]}
+    table = json.loads((out / "runs.json").read_text())
+    assert [(r["seed"], r["vary"]["sac.tau"]) for r in table] == [
+        (0, 0.005), (1, 0.005), (0, 0.02), (1, 0.02)]
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [400, 800]
     for r in records:
-        assert len(r["coverage"]) == 2 and r["env_steps_per_s"] > 0
-        assert len(r["chosen_goals"]) == 2
+        assert len(r["coverage"]) == 4 and r["env_steps_per_s"] > 0
+        assert len(r["chosen_goals"]) == 4
     assert (out / "checkpoint.msgpack").stat().st_size > 0
     assert (out / "coverage.png").stat().st_size > 0 and (out / "goals.pdf").exists()
     figures = tmp_path / "figures"

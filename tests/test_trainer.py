@@ -29,6 +29,27 @@ def test_same_seed_reproduces_and_seeds_differ(trained):
     assert not np.array_equal(p[0], p[1])
 
 
+def test_varied_hyperparameters_share_one_program(trained, tiny_overrides):
+    """A batch over two learning rates: its lr-1e-3 run is the plain run of that seed
+    (so runs do not leak into each other) and its other run differs."""
+    config = resolve(overrides=tiny_overrides + ["vary.sac.learning_rate=[0.001, 0.004]",
+                                                 "vary.pcl.q_lower=[0.1]"],
+                     steps=800, seeds=1)
+    assert config.runs == 2
+    hp = stack_hyperparameters(config)
+    np.testing.assert_allclose(hp["sac"]["learning_rate"], [1e-3, 4e-3])
+    np.testing.assert_allclose(hp["pcl"]["q_lower"], [0.1, 0.1])
+    np.testing.assert_allclose(hp["sac"]["gamma"], [0.99, 0.99])
+    trainer = make_train(config)
+    keys = jax.vmap(jax.random.key)(jnp.array([0, 0]))
+    _, metrics = jax.jit(trainer.train)(keys, hp)
+    _, _, plain = trained  # run 0: seed 0 at the default learning rate 1e-3
+    np.testing.assert_allclose(metrics["critic_loss"][:, 0], plain["critic_loss"][:, 0],
+                               rtol=1e-4)
+    np.testing.assert_array_equal(metrics["coverage"][:, 0], plain["coverage"][:, 0])
+    assert not np.allclose(metrics["critic_loss"][:, 1], metrics["critic_loss"][:, 0])
+
+
 def test_metrics_are_finite_and_counted(trained):
     trainer, state, metrics = trained
     assert metrics["coverage"].shape == (2, 3)  # 2 evaluations x 3 runs

@@ -1,0 +1,181 @@
+"""Our side of the benchmark suite: this machine's matmul peak, the time and FLOPs of each
+compiled update (the roofline), and env steps/s of the full training loop.
+
+FLOPs come from XLA's cost analysis of the compiled single call (a `lax.scan` body is
+counted once there, so fused loops are timed but never used for counting).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from pcljax.config import resolve
+from pcljax.trainer import make_train, shard_runs, stack_hyperparameters
+
+#: SAC network/batch/update-ratio settings compared across libraries
+CONFIGS = {
+    "small": ["sac.hidden=[64, 64]", "sac.batch_size=256", "sac.train_every=1"],
+    "medium": ["sac.hidden=[256, 256]", "sac.batch_size=256", "sac.train_every=1"],
+    "paper": ["sac.hidden=[400, 600, 600]", "sac.batch_size=900", "sac.train_every=14"],
+}
+#: timing overrides: learning from the first step a batch can be drawn
+MEASURE = ["sac.warmup_steps=0", "pcl.warmup_episodes=0"]
+
+
+def best_seconds(fn: Callable[[], object], repeats: int = 5) -> float:
+    """Fastest of `repeats` calls of `fn` (its result blocked on), after one warm call."""
+    jax.block_until_ready(fn())
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def compiled_flops(fn: Callable, *args) -> float:
+    """FLOPs of one call of `jax.jit(fn)(*args)` from XLA's cost analysis."""
+    analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
+    if isinstance(analysis, list):  # older jax: one dict per device program
+        analysis = analysis[0]
+    return float(analysis.get("flops", math.nan))
+
+
+@jax.jit
+def _matmul_chain(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a @ b @ b ... (8 products in one program, so dispatch overhead stays negligible)."""
+    return jax.lax.scan(lambda x, _: (x @ b, None), a, None, length=8)[0]
+
+
+def matmul_peak(sizes: tuple[int, ...] = (1024, 2048), repeats: int = 5) -> dict:
+    """Best float32 GFLOP/s of a chain of square matmuls on the default device."""
+    best = 0.0
+    for n in sizes:
+        a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+        b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32) / n**0.5
+        seconds = best_seconds(lambda a=a, b=b: _matmul_chain(a, b), repeats)
+        best = max(best, 8 * 2 * n**3 / seconds / 1e9)
+    return {"matmul_peak_gflops": best, "matmul_sizes": list(sizes)}
+
+
+def _one_run(env: str, curriculum: str, overrides: list[str]):
+    """A built trainer, its one-run state and hyperparameters (run axis removed)."""
+    config = resolve(env=env, curriculum=curriculum, seeds=1, overrides=[*overrides, *MEASURE])
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    state = jax.jit(trainer.init)(jax.random.split(jax.random.key(0), 1), hp)
+    run = jax.tree.map(lambda a: a[0], state.runs)
+    return config, trainer, run, jax.tree.map(lambda v: v[0], hp)
+
+
+def component_costs(env: str, config_name: str, peak_gflops: float, fused: int = 10) -> list:
+    """Time, FLOPs and fraction of the matmul peak of the SAC update, the MDN update, one
+    goal proposal and one acting step, each at `config_name` on `env` (one run)."""
+    config, trainer, run, hp = _one_run(env, "pcl", CONFIGS[config_name])
+    sac, cur = trainer.sac, trainer.curriculum
+    B, Bm = config.sac.batch_size, config.pcl.mdn.batch_size
+    obs, goal = trainer.obs_size, trainer.env.goal_size
+    action = trainer.env.action_size
+    keys = jax.random.split(jax.random.key(1), 6)
+    sac_batch = {"x": jax.random.normal(keys[0], (B, obs + goal)),
+                 "action": jax.random.uniform(keys[1], (B, action), minval=-1, maxval=1),
+                 "reward": jnp.zeros(B), "next_x": jax.random.normal(keys[2], (B, obs + goal)),
+                 "terminal": jnp.zeros(B)}
+    mdn_batch = {"obs": jax.random.normal(keys[3], (Bm, obs)),
+                 "action": jax.random.uniform(keys[4], (Bm, action), minval=-1, maxval=1),
+                 "goal": jax.random.normal(keys[5], (Bm, goal))}
+    policy = trainer.policy(run.sac.actor_params)
+    s0 = run.env_state.obs[0]
+
+    def sac_update(state, key):
+        return sac.update(state, sac_batch, key, hp["sac"])[0]
+
+    def mdn_update(state, key):
+        return cur.model.update(state, mdn_batch, key, hp["mdn"])[0]
+
+    def proposal(state, key):
+        return cur.propose(state, key, s0, policy, hp)[1]
+
+    def act(params, key):
+        x = jnp.concatenate([run.env_state.obs, run.env_state.info["goal"]], axis=-1)
+        return sac.sample_action(params, x, key)[0]
+
+    rows = []
+    for name, fn, arg, carries in (("sac_update", sac_update, run.sac, True),
+                                   ("mdn_update", mdn_update, run.curriculum.mdn, True),
+                                   ("goal_proposal", proposal, run.curriculum, False),
+                                   ("act", act, run.sac.actor_params, False)):
+        flops = compiled_flops(fn, arg, jax.random.key(0))
+
+        def repeated(arg, key, fn=fn, carries=carries):
+            """`fused` calls in one program (each carrying state on when it is an update)."""
+            def body(x, k):
+                out = fn(x, k)
+                return (out if carries else x), None
+            return jax.lax.scan(body, arg, jax.random.split(key, fused))[0]
+
+        program = jax.jit(repeated)
+        seconds = best_seconds(lambda program=program, arg=arg: program(arg, jax.random.key(2)))
+        per_call = seconds / fused
+        rows.append({"config": config_name, "env": env, "component": name,
+                     "ms": 1e3 * per_call, "per_s": 1 / per_call, "gflop": flops / 1e9,
+                     "gflops": flops / per_call / 1e9,
+                     "peak_fraction": flops / per_call / 1e9 / peak_gflops})
+    return rows
+
+
+def flops_per_env_step(components: list, loop: dict) -> float:
+    """The loop's FLOPs per env step (per run): SAC and MDN updates at their schedules,
+    a proposal per episode, one acting step per iteration over `num_envs` envs."""
+    by_name = {row["component"]: row["gflop"] * 1e9 for row in components}
+    every = loop["schedule"]
+    flops = (by_name["sac_update"] * every["gradient_steps"] / every["sac_train_every"]
+             + by_name["act"] / every["num_envs"])
+    if loop["curriculum"] == "pcl":
+        flops += (by_name["mdn_update"] / every["mdn_train_every"]
+                  + by_name["goal_proposal"] / every["episode_length"])
+    return flops
+
+
+def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
+                    total_steps: int, hp_batch: Callable | None = None) -> dict:
+    """Aggregate env steps/s of the training loop (coverage evaluation excluded) over
+    about `total_steps` env steps of all `seeds` runs, once learning has started.
+
+    `hp_batch(config) -> hp`: hyperparameters that differ per run (default: the same)."""
+    config = resolve(env=env, curriculum=curriculum, seeds=seeds,
+                     overrides=[*CONFIGS[config_name], *MEASURE])
+    trainer = make_train(config)
+    period = math.lcm(trainer.train_period, trainer.learn_period or 1)
+    per_run = max(total_steps // seeds, trainer.env.episode_length, trainer.learning_starts // 4)
+    iterations = -(-per_run // (period * config.num_envs)) * period
+    hp = shard_runs(hp_batch(config) if hp_batch else stack_hyperparameters(config), seeds)
+    keys = shard_runs(jax.vmap(jax.random.key)(jnp.arange(seeds)), seeds)
+    t0 = time.perf_counter()
+    state = jax.jit(trainer.init)(keys, hp)
+    chunk = jax.jit(trainer.chunk, static_argnums=(2, 3), donate_argnums=0)
+    compiled = chunk.lower(state, hp, iterations, False).compile()
+    compile_s = time.perf_counter() - t0
+    # warm-up chunks: fill the replay until learning has run a full chunk
+    while int(state.env_steps) < trainer.learning_starts + iterations * config.num_envs:
+        state, _ = compiled(state, hp)
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    state, metrics = compiled(state, hp)
+    jax.block_until_ready((state, metrics))
+    seconds = time.perf_counter() - t0
+    steps = seeds * iterations * config.num_envs
+    return {"env": env, "config": config_name, "curriculum": curriculum, "runs": seeds,
+            "hp_batch": hp_batch is not None, "steps_per_s": steps / seconds,
+            "per_run_steps_per_s": steps / seconds / seeds, "compile_s": compile_s,
+            "timed_steps": steps, "devices": len(jax.local_devices()),
+            "schedule": {"sac_train_every": config.sac.train_every,
+                         "gradient_steps": config.sac.gradient_steps,
+                         "mdn_train_every": config.pcl.mdn.train_every,
+                         "num_envs": config.num_envs,
+                         "episode_length": trainer.env.episode_length}}
