@@ -17,14 +17,22 @@ import jax.numpy as jnp
 from pcljax.config import resolve
 from pcljax.trainer import make_train, shard_runs, stack_hyperparameters
 
-#: SAC network/batch/update-ratio settings compared across libraries
-CONFIGS = {
-    "small": ["sac.hidden=[64, 64]", "sac.batch_size=256", "sac.train_every=1"],
-    "medium": ["sac.hidden=[256, 256]", "sac.batch_size=256", "sac.train_every=1"],
-    "paper": ["sac.hidden=[400, 600, 600]", "sac.batch_size=900", "sac.train_every=14"],
+#: SAC settings compared across libraries: (hidden layers, batch size, env steps per update)
+SAC_SETTINGS = {
+    "small": ([64, 64], 256, 1),
+    "medium": ([256, 256], 256, 1),
+    "paper": ([400, 600, 600], 900, 14),
 }
 #: timing overrides: learning from the first step a batch can be drawn
 MEASURE = ["sac.warmup_steps=0", "pcl.warmup_episodes=0"]
+
+
+
+def overrides(name: str) -> list[str]:
+    """Config overrides of SAC setting `name`, plus the timing overrides."""
+    hidden, batch_size, train_every = SAC_SETTINGS[name]
+    return [f"sac.hidden={hidden}", f"sac.batch_size={batch_size}",
+            f"sac.train_every={train_every}", *MEASURE]
 
 
 def best_seconds(fn: Callable[[], object], repeats: int = 5) -> float:
@@ -63,9 +71,9 @@ def matmul_peak(sizes: tuple[int, ...] = (1024, 2048), repeats: int = 5) -> dict
     return {"matmul_peak_gflops": best, "matmul_sizes": list(sizes)}
 
 
-def _one_run(env: str, curriculum: str, overrides: list[str]):
+def _one_run(env: str, curriculum: str, settings: list[str]):
     """A built trainer, its one-run state and hyperparameters (run axis removed)."""
-    config = resolve(env=env, curriculum=curriculum, seeds=1, overrides=[*overrides, *MEASURE])
+    config = resolve(env=env, curriculum=curriculum, seeds=1, overrides=settings)
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
     state = jax.jit(trainer.init)(jax.random.split(jax.random.key(0), 1), hp)
@@ -76,7 +84,7 @@ def _one_run(env: str, curriculum: str, overrides: list[str]):
 def component_costs(env: str, config_name: str, peak_gflops: float, fused: int = 10) -> list:
     """Time, FLOPs and fraction of the matmul peak of the SAC update, the MDN update, one
     goal proposal and one acting step, each at `config_name` on `env` (one run)."""
-    config, trainer, run, hp = _one_run(env, "pcl", CONFIGS[config_name])
+    config, trainer, run, hp = _one_run(env, "pcl", overrides(config_name))
     sac, cur = trainer.sac, trainer.curriculum
     B, Bm = config.sac.batch_size, config.pcl.mdn.batch_size
     obs, goal = trainer.obs_size, trainer.env.goal_size
@@ -113,11 +121,12 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
         flops = compiled_flops(fn, arg, jax.random.key(0))
 
         def repeated(arg, key, fn=fn, carries=carries):
-            """`fused` calls in one program (each carrying state on when it is an update)."""
+            """`fused` calls in one program: an update carries its state on; any other
+            call's outputs are all kept, so none of its work can be dropped."""
             def body(x, k):
                 out = fn(x, k)
-                return (out if carries else x), None
-            return jax.lax.scan(body, arg, jax.random.split(key, fused))[0]
+                return (out, None) if carries else (x, out)
+            return jax.lax.scan(body, arg, jax.random.split(key, fused))
 
         program = jax.jit(repeated)
         seconds = best_seconds(lambda program=program, arg=arg: program(arg, jax.random.key(2)))
@@ -149,7 +158,7 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
 
     `hp_batch(config) -> hp`: hyperparameters that differ per run (default: the same)."""
     config = resolve(env=env, curriculum=curriculum, seeds=seeds,
-                     overrides=[*CONFIGS[config_name], *MEASURE])
+                     overrides=overrides(config_name))
     trainer = make_train(config)
     period = math.lcm(trainer.train_period, trainer.learn_period or 1)
     per_run = max(total_steps // seeds, trainer.env.episode_length, trainer.learning_starts // 4)

@@ -139,6 +139,10 @@ class TrainConfig:
     num_envs: int = 1
     #: env steps (per env) between coverage evaluations
     eval_every: int = 5000
+    #: how the SAC updates of a batch of runs execute: "vmapped" (one batched program),
+    #: "sequential" (one run after another) or "auto" (sequential on a CPU for large
+    #: networks, where batched matmuls were slower; see `trainer.sequential_sac_updates`)
+    run_updates: str = "auto"
     sac: SACConfig = field(default_factory=SACConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     pcl: PCLConfig = field(default_factory=PCLConfig)
@@ -349,6 +353,8 @@ def validate(config: TrainConfig) -> TrainConfig:
     require(config.seeds > 0, f"seeds must be > 0, got {config.seeds}")
     require(config.num_envs > 0, f"num_envs must be > 0, got {config.num_envs}")
     require(config.eval_every > 0, f"eval_every must be > 0, got {config.eval_every}")
+    require(config.run_updates in ("auto", "vmapped", "sequential"),
+            f"run_updates must be auto, vmapped or sequential, got {config.run_updates!r}")
     require(len(sac.hidden) > 0 and all(w > 0 for w in sac.hidden),
             f"sac.hidden must be positive layer widths, got {list(sac.hidden)}")
     require(sac.batch_size > 0, f"sac.batch_size must be > 0, got {sac.batch_size}")

@@ -72,6 +72,25 @@ def schedule(every: int, num_envs: int, what: str) -> tuple[int, int]:
     )
 
 
+#: `run_updates = "auto"` updates runs one after another on a CPU when the SAC update
+#: is at least this large (batch size x critic multiply-adds per sample): the paper-like
+#: [400, 600, 600] / batch 900 is 5.4e8, the default [256, 256] / 256 is 1.7e7
+SEQUENTIAL_UPDATE_SIZE = 1e8
+
+
+def sequential_sac_updates(config: TrainConfig, obs_size: int, env: GoalEnv) -> bool:
+    """Whether SAC updates of the runs go one after another (`lax.map`) rather than
+    vmapped: on a CPU each large update already keeps every core busy, and XLA's batched
+    matmuls ran ~10% below its plain ones (paper-like config: 101 vs 91 ms per run per
+    update at 4 runs, `benchmarks/run.py`); on accelerators batching wins."""
+    if config.run_updates != "auto":
+        return config.run_updates == "sequential"
+    widths = [obs_size + env.goal_size + env.action_size, *config.sac.hidden, 1]
+    macs = sum(a * b for a, b in zip(widths, widths[1:], strict=False))
+    return (jax.default_backend() == "cpu"
+            and config.sac.batch_size * macs >= SEQUENTIAL_UPDATE_SIZE)
+
+
 def make_curriculum(config: TrainConfig, env: GoalEnv) -> Curriculum:
     try:
         factory = CURRICULA[config.curriculum]
@@ -136,6 +155,7 @@ class Trainer:
         self.iterations_per_eval = config.eval_every // E
         self.evaluate = make_evaluate(env, self.sac.deterministic_action)
         self.use_her = config.replay.her_ratio > 0
+        self.sequential_updates = sequential_sac_updates(config, self.obs_size, env)
 
     # ------------------------------------------------------------------- pieces
     def policy(self, actor_params: dict) -> Callable[[jax.Array, jax.Array], jax.Array]:
@@ -201,15 +221,31 @@ class Trainer:
             "terminal": terminal,
         }
 
-    def _train_sac(self, run: RunState, key: jax.Array, hp: dict) -> tuple[SACState, dict]:
-        def one(sac_state, key):
-            batch_key, update_key = jax.random.split(key)
-            batch = self._sac_batch(run.replay, batch_key, hp)
-            return self.sac.update(sac_state, batch, update_key, hp["sac"])
+    def _sac_batches(self, replay: rb.ReplayState, key: jax.Array, hp: dict) -> dict:
+        """The minibatches of one call's `updates_per_call` updates: leading axis U."""
+        keys = jax.random.split(key, self.updates_per_call)
+        return jax.vmap(self._sac_batch, in_axes=(None, 0, None))(replay, keys, hp)
 
-        sac_state, metrics = jax.lax.scan(
-            one, run.sac, jax.random.split(key, self.updates_per_call))
+    def _sac_updates(self, sac_state: SACState, batches: dict, key: jax.Array,
+                     hp: dict) -> tuple[SACState, dict]:
+        """One call's updates, one after another, on pre-drawn minibatches."""
+        def one(state, inputs):
+            batch, key = inputs
+            return self.sac.update(state, batch, key, hp["sac"])
+
+        keys = jax.random.split(key, self.updates_per_call)
+        sac_state, metrics = jax.lax.scan(one, sac_state, (batches, keys))
         return sac_state, jax.tree.map(jnp.mean, metrics)
+
+    def _train_all_sac(self, runs: RunState, key: jax.Array, hp: dict):
+        """SAC updates of every run: minibatches are drawn vmapped over runs; the
+        updates are vmapped too, or (`sequential_updates`) done one run after another."""
+        batch_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(key), 1, 0)
+        batches = jax.vmap(self._sac_batches)(runs.replay, batch_keys, hp)
+        if self.sequential_updates:
+            return jax.lax.map(lambda args: self._sac_updates(*args),
+                               (runs.sac, batches, update_keys, hp))
+        return jax.vmap(self._sac_updates)(runs.sac, batches, update_keys, hp)
 
     def _learn_curriculum(self, run: RunState, key: jax.Array, hp: dict):
         def one(cur, key):
@@ -301,7 +337,7 @@ class Trainer:
         learning = env_steps >= self.learning_starts
 
         def train(runs):
-            sac_state, metrics = jax.vmap(self._train_sac)(runs, keys[:, 3], hp)
+            sac_state, metrics = self._train_all_sac(runs, keys[:, 3], hp)
             return runs._replace(sac=sac_state), metrics
 
         runs, sac_metrics = self._maybe(

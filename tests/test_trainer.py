@@ -1,5 +1,7 @@
 """The scanned training program: reproducibility, seeds, HER relabelling, metrics."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,6 +50,19 @@ def test_varied_hyperparameters_share_one_program(trained, tiny_overrides):
                                rtol=1e-4)
     np.testing.assert_array_equal(metrics["coverage"][:, 0], plain["coverage"][:, 0])
     assert not np.allclose(metrics["critic_loss"][:, 1], metrics["critic_loss"][:, 0])
+
+
+def test_sequential_updates_match_vmapped(trained, tiny_config):
+    """Updating runs one after another (the CPU path for large networks) computes what
+    the vmapped updates compute."""
+    config = dataclasses.replace(tiny_config, run_updates="sequential")
+    trainer = make_train(config)
+    assert trainer.sequential_updates and not trained[0].sequential_updates
+    keys = jax.vmap(jax.random.key)(jnp.array([0, 1, 0]))
+    _, metrics = jax.jit(trainer.train)(keys, stack_hyperparameters(config))
+    _, _, vmapped = trained
+    np.testing.assert_allclose(metrics["critic_loss"], vmapped["critic_loss"], rtol=1e-4)
+    np.testing.assert_array_equal(metrics["coverage"], vmapped["coverage"])
 
 
 def test_metrics_are_finite_and_counted(trained):

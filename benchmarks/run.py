@@ -1,0 +1,215 @@
+"""The benchmark suite: one entry point, a JSON result file and markdown tables.
+
+    python -m benchmarks.run                      # everything (about 40 min on 2 cores)
+    python -m benchmarks.run --quick              # shorter measurements
+    python -m benchmarks.run --sections peak components --configs paper
+    python -m benchmarks.run --host-devices 2     # split run batches over 2 CPU devices
+
+Sections:
+  peak        float32 matmul GFLOP/s of this machine: the roofline's ceiling
+  components  SAC update, MDN update, goal proposal (M = 1000), acting step: time, FLOPs
+              (XLA cost analysis) and achieved GFLOP/s as a fraction of the peak
+  loop        env steps/s of the training loop (PCL and uniform; DC motor and the 21x21
+              maze), compile apart, 1 run and vmapped batches of runs, a batch whose runs
+              differ in traced hyperparameters, and the loop's FLOP lower bound
+  baselines   SB3 and sbx SAC (when installed: pip install -e .[baselines]) on the same
+              tasks and SAC settings, against ours (uniform and PCL), as ratios
+
+Every ratio compares rows measured in this same process. Run nothing else meanwhile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+SECTIONS = ("peak", "components", "loop", "baselines")
+#: timed env steps (all runs together) per loop measurement, and per baseline measurement
+LOOP_STEPS = {"small": 3000, "medium": 1500, "paper": 700}
+BASELINE_STEPS = {"small": 1000, "medium": 500, "paper": 700}
+BASELINE_TASKS = ("dc_motor", "PointMaze_UMaze-v3")
+#: the spread of traced hyperparameters in the "hp batch" rows (run r takes value r mod n)
+HP_SPREAD = {"sac.learning_rate": [3e-4, 1e-3, 3e-3], "sac.tau": [0.005, 0.01],
+             "pcl.q_lower": [0.1, 0.2, 0.3], "pcl.q_upper": [0.8, 0.9],
+             "pcl.mdn.learning_rate": [3e-4, 1e-3]}
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a quarter of the steps")
+    parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
+    parser.add_argument("--envs", nargs="+", default=["dc_motor", "point_maze/square21"])
+    parser.add_argument("--configs", nargs="+", default=["medium", "paper"],
+                        choices=list(LOOP_STEPS), help="SAC settings of the loop section")
+    parser.add_argument("--runs", type=int, nargs="+", default=[1, 4, 16],
+                        help="batch sizes (vmapped seeds) of the loop section")
+    parser.add_argument("--hp-batch", type=int, default=4,
+                        help="runs of the batch with differing hyperparameters (0: none)")
+    parser.add_argument("--baseline-configs", nargs="+", default=["small", "medium", "paper"],
+                        choices=list(LOOP_STEPS))
+    parser.add_argument("--host-devices", type=int, default=1,
+                        help="CPU devices to split run batches over (XLA host devices)")
+    parser.add_argument("--out", type=Path, help="result file (default "
+                        "benchmarks/results/<platform>-<date>.json)")
+    return parser.parse_args()
+
+
+def table(rows: list[dict], columns: dict[str, str]) -> str:
+    """A markdown table of `rows` with `columns` {key: header}; floats shown short."""
+    def cell(value):
+        if isinstance(value, float):
+            return f"{value:.3g}" if abs(value) < 100 else f"{value:.0f}"
+        return "" if value is None else str(value)
+
+    lines = ["| " + " | ".join(columns.values()) + " |",
+             "| " + " | ".join("---" for _ in columns) + " |"]
+    lines += ["| " + " | ".join(cell(r.get(k)) for k in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    args = parse_args()
+    if args.host_devices > 1:  # must precede the first jax import
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_"
+                                   f"platform_device_count={args.host_devices}")
+    import jax
+
+    from benchmarks import measure
+
+    scale = 0.25 if args.quick else 1.0
+    device = jax.devices()[0]
+    machine = {"platform": device.platform, "device": device.device_kind,
+               "devices": len(jax.local_devices()), "cpu": platform.processor()
+               or platform.machine(), "cores": os.cpu_count(), "jax": jax.__version__,
+               "xla_flags": os.environ.get("XLA_FLAGS", ""), "quick": args.quick,
+               "date": time.strftime("%Y-%m-%d %H:%M")}
+    out = args.out or Path("benchmarks/results") / (
+        f"{device.platform}-{time.strftime('%Y%m%d-%H%M%S')}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result: dict = {"machine": machine}
+
+    def save() -> None:
+        out.write_text(json.dumps(result, indent=2) + "\n")
+
+    print(f"machine: {json.dumps(machine)}\n", flush=True)
+    peak = measure.matmul_peak()
+    result["peak"] = peak
+    print(f"float32 matmul peak: {peak['matmul_peak_gflops']:.0f} GFLOP/s\n", flush=True)
+
+    components: dict[tuple[str, str], list] = {}
+
+    def costs(env: str, config: str) -> list:
+        if (env, config) not in components:
+            components[env, config] = measure.component_costs(
+                env, config, peak["matmul_peak_gflops"])
+        return components[env, config]
+
+    if "components" in args.sections:
+        rows = [row for env in args.envs for config in args.configs
+                for row in costs(env, config)]
+        result["components"] = rows
+        save()
+        print(table(rows, {"env": "env", "config": "config", "component": "component",
+                           "ms": "ms", "per_s": "per s", "gflop": "GFLOP",
+                           "gflops": "GFLOP/s", "peak_fraction": "of peak"}) + "\n",
+              flush=True)
+
+    loop_rows: list[dict] = []
+
+    def loop(env: str, config: str, curriculum: str, runs: int, spread: bool = False):
+        hp_batch = (lambda c: spread_hyperparameters(c, runs)) if spread else None
+        row = measure.loop_throughput(env, curriculum, config, runs,
+                                      int(LOOP_STEPS[config] * scale * 4), hp_batch)
+        bound = measure.flops_per_env_step(costs(env, config), row)
+        row["bound_steps_per_s"] = peak["matmul_peak_gflops"] * 1e9 / bound
+        row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]
+        single = [r for r in loop_rows if (r["env"], r["config"], r["curriculum"], r["runs"],
+                                           r["hp_batch"]) == (env, config, curriculum, 1, False)]
+        row["vs_one_run"] = row["steps_per_s"] / single[0]["steps_per_s"] if single else None
+        loop_rows.append(row)
+        print(table([row], LOOP_COLUMNS).splitlines()[-1], flush=True)
+        return row
+
+    if "loop" in args.sections:
+        print(table([], LOOP_COLUMNS), flush=True)
+        for env in args.envs:
+            for config in args.configs:
+                for curriculum in ("uniform", "pcl"):
+                    for runs in args.runs:
+                        loop(env, config, curriculum, runs)
+                    if curriculum == "pcl" and args.hp_batch and env == args.envs[0]:
+                        loop(env, config, curriculum, args.hp_batch, spread=True)
+                result["loop"] = loop_rows
+                save()
+        print(flush=True)
+
+    if "baselines" in args.sections:
+        from benchmarks import baselines
+
+        have = baselines.available()
+        rows = []
+        for task in BASELINE_TASKS:
+            ours_env = baselines.OUR_ENV[task]
+            for config in args.baseline_configs:
+                row = {"task": task, "config": config}
+                for curriculum in ("uniform", "pcl"):
+                    done = [r for r in loop_rows if (r["env"], r["config"], r["curriculum"],
+                            r["runs"], r["hp_batch"]) == (ours_env, config, curriculum, 1,
+                                                          False)]
+                    ours = done[0] if done else loop(ours_env, config, curriculum, 1)
+                    row[f"ours_{curriculum}"] = ours["steps_per_s"]
+                settings = measure.SAC_SETTINGS[config]
+                for library in ("sb3", "sbx"):
+                    if not have[library]:
+                        continue
+                    theirs = baselines.sac_throughput(
+                        library, task, *settings, steps=int(BASELINE_STEPS[config] * scale * 4))
+                    row[library] = theirs["steps_per_s"]
+                    row[f"ours_over_{library}"] = row["ours_uniform"] / theirs["steps_per_s"]
+                    row[f"pcl_over_{library}"] = row["ours_pcl"] / theirs["steps_per_s"]
+                rows.append(row)
+                result["baselines"] = rows
+                result["loop"] = loop_rows
+                save()
+        if not any(have.values()):
+            print("baselines: neither stable-baselines3 nor sbx is installed "
+                  "(pip install -e .[baselines])")
+        print(table(rows, {"task": "task", "config": "config", "ours_uniform": "ours SAC",
+                           "ours_pcl": "ours PCL", "sb3": "SB3", "sbx": "sbx",
+                           "ours_over_sb3": "ours/SB3", "ours_over_sbx": "ours/sbx",
+                           "pcl_over_sb3": "PCL/SB3", "pcl_over_sbx": "PCL/sbx"}), flush=True)
+    save()
+    print(f"\nwrote {out}")
+
+
+LOOP_COLUMNS = {"env": "env", "config": "config", "curriculum": "curriculum",
+                "runs": "runs", "hp_batch": "varied hp", "steps_per_s": "env steps/s",
+                "per_run_steps_per_s": "per run", "vs_one_run": "vs 1 run",
+                "compile_s": "compile s", "bound_steps_per_s": "FLOP bound steps/s",
+                "time_over_bound": "time / bound", "devices": "devices"}
+
+
+def spread_hyperparameters(config, runs: int) -> dict:
+    """Traced hyperparameters that differ per run (`HP_SPREAD`, run r taking value
+    r mod n of each list), through the same `vary` path as `pcljax train --vary`."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from pcljax.config import hyperparameters, variants
+
+    per_run = []
+    for r in range(runs):
+        vary = {name: [values[r % len(values)]] for name, values in HP_SPREAD.items()}
+        ((_, variant),) = variants(dataclasses.replace(config, vary=vary))
+        per_run.append(hyperparameters(variant))
+    return jax.tree.map(lambda *v: jnp.stack(v), *per_run)
+
+
+if __name__ == "__main__":
+    main()
