@@ -242,7 +242,7 @@ class Trainer:
         updates are vmapped too, or (`sequential_updates`) done one run after another."""
         batch_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(key), 1, 0)
         batches = jax.vmap(self._sac_batches)(runs.replay, batch_keys, hp)
-        if self.sequential_updates:
+        if self.sequential_updates and key.shape[0] > 1:  # (a map over one run was slower)
             return jax.lax.map(lambda args: self._sac_updates(*args),
                                (runs.sac, batches, update_keys, hp))
         return jax.vmap(self._sac_updates)(runs.sac, batches, update_keys, hp)
