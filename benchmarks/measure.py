@@ -60,8 +60,11 @@ def _matmul_chain(a: jax.Array, b: jax.Array) -> jax.Array:
     return jax.lax.scan(lambda x, _: (x @ b, None), a, None, length=8)[0]
 
 
-def matmul_peak(sizes: tuple[int, ...] = (1024, 2048), repeats: int = 5) -> dict:
-    """Best float32 GFLOP/s of a chain of square matmuls on the default device."""
+def matmul_peak(sizes: tuple[int, ...] | None = None, repeats: int = 5) -> dict:
+    """Best float32 GFLOP/s of a chain of square matmuls on the default device (at
+    jax's default matmul precision, which the training program uses too)."""
+    if sizes is None:
+        sizes = (1024, 2048) if jax.default_backend() == "cpu" else (4096, 8192)
     best = 0.0
     for n in sizes:
         a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)

@@ -130,12 +130,13 @@ def main() -> None:
         single = [r for r in loop_rows if (r["env"], r["config"], r["curriculum"], r["runs"],
                                            r["hp_batch"]) == (env, config, curriculum, 1, False)]
         row["vs_one_run"] = row["steps_per_s"] / single[0]["steps_per_s"] if single else None
+        if not loop_rows:
+            print(table([], LOOP_COLUMNS), flush=True)
         loop_rows.append(row)
         print(table([row], LOOP_COLUMNS).splitlines()[-1], flush=True)
         return row
 
     if "loop" in args.sections:
-        print(table([], LOOP_COLUMNS), flush=True)
         for env in args.envs:
             for config in args.configs:
                 for curriculum in ("uniform", "pcl"):
@@ -175,6 +176,7 @@ def main() -> None:
                 result["baselines"] = rows
                 result["loop"] = loop_rows
                 save()
+        print(flush=True)
         if not any(have.values()):
             print("baselines: neither stable-baselines3 nor sbx is installed "
                   "(pip install -e .[baselines])")
