@@ -155,13 +155,15 @@ def flops_per_env_step(components: list, loop: dict) -> float:
 
 
 def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
-                    total_steps: int, hp_batch: Callable | None = None) -> dict:
+                    total_steps: int, hp_batch: Callable | None = None,
+                    extra: tuple[str, ...] = ()) -> dict:
     """Aggregate env steps/s of the training loop (coverage evaluation excluded) over
     about `total_steps` env steps of all `seeds` runs, once learning has started.
 
-    `hp_batch(config) -> hp`: hyperparameters that differ per run (default: the same)."""
+    `hp_batch(config) -> hp`: hyperparameters that differ per run (default: the same);
+    `extra`: further config overrides."""
     config = resolve(env=env, curriculum=curriculum, seeds=seeds,
-                     overrides=overrides(config_name))
+                     overrides=[*overrides(config_name), *extra])
     trainer = make_train(config)
     period = math.lcm(trainer.train_period, trainer.learn_period or 1)
     per_run = max(total_steps // seeds, trainer.env.episode_length, trainer.learning_starts // 4)
@@ -183,7 +185,9 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
     seconds = time.perf_counter() - t0
     steps = seeds * iterations * config.num_envs
     return {"env": env, "config": config_name, "curriculum": curriculum, "runs": seeds,
-            "hp_batch": hp_batch is not None, "steps_per_s": steps / seconds,
+            "hp_batch": hp_batch is not None,
+            "run_updates": "sequential" if trainer.sequential_updates and seeds > 1
+            else "vmapped", "steps_per_s": steps / seconds,
             "per_run_steps_per_s": steps / seconds / seeds, "compile_s": compile_s,
             "timed_steps": steps, "devices": len(jax.local_devices()),
             "schedule": {"sac_train_every": config.sac.train_every,

@@ -120,15 +120,17 @@ def main() -> None:
 
     loop_rows: list[dict] = []
 
-    def loop(env: str, config: str, curriculum: str, runs: int, spread: bool = False):
+    def loop(env: str, config: str, curriculum: str, runs: int, spread: bool = False,
+             extra: tuple[str, ...] = ()):
         hp_batch = (lambda c: spread_hyperparameters(c, runs)) if spread else None
         row = measure.loop_throughput(env, curriculum, config, runs,
-                                      int(LOOP_STEPS[config] * scale * 4), hp_batch)
+                                      int(LOOP_STEPS[config] * scale * 4), hp_batch, extra)
         bound = measure.flops_per_env_step(costs(env, config), row)
         row["bound_steps_per_s"] = peak["matmul_peak_gflops"] * 1e9 / bound
         row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]
         single = [r for r in loop_rows if (r["env"], r["config"], r["curriculum"], r["runs"],
-                                           r["hp_batch"]) == (env, config, curriculum, 1, False)]
+                                           r["hp_batch"]) == (env, config, curriculum, 1, False)
+                  and r["run_updates"] == "vmapped"]
         row["vs_one_run"] = row["steps_per_s"] / single[0]["steps_per_s"] if single else None
         if not loop_rows:
             print(table([], LOOP_COLUMNS), flush=True)
@@ -144,6 +146,12 @@ def main() -> None:
                         loop(env, config, curriculum, runs)
                     if curriculum == "pcl" and args.hp_batch and env == args.envs[0]:
                         loop(env, config, curriculum, args.hp_batch, spread=True)
+                    if (config == "paper" and curriculum == "uniform" and env == args.envs[0]
+                            and jax.default_backend() == "cpu"):
+                        # the alternative to this CPU's sequential updates, for the record
+                        for runs in args.runs[1:]:
+                            loop(env, config, curriculum, runs,
+                                 extra=("run_updates=vmapped",))
                 result["loop"] = loop_rows
                 save()
         print(flush=True)
@@ -189,7 +197,8 @@ def main() -> None:
 
 
 LOOP_COLUMNS = {"env": "env", "config": "config", "curriculum": "curriculum",
-                "runs": "runs", "hp_batch": "varied hp", "steps_per_s": "env steps/s",
+                "runs": "runs", "hp_batch": "varied hp", "run_updates": "run updates",
+                "steps_per_s": "env steps/s",
                 "per_run_steps_per_s": "per run", "vs_one_run": "vs 1 run",
                 "compile_s": "compile s", "bound_steps_per_s": "FLOP bound steps/s",
                 "time_over_bound": "time / bound", "devices": "devices"}
