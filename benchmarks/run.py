@@ -135,6 +135,8 @@ def main() -> None:
         if not loop_rows:
             print(table([], LOOP_COLUMNS), flush=True)
         loop_rows.append(row)
+        result["loop"] = loop_rows
+        save()  # after every row, so an interrupted suite keeps what it measured
         print(table([row], LOOP_COLUMNS).splitlines()[-1], flush=True)
         return row
 
@@ -152,8 +154,6 @@ def main() -> None:
                         for runs in args.runs[1:]:
                             loop(env, config, curriculum, runs,
                                  extra=("run_updates=vmapped",))
-                result["loop"] = loop_rows
-                save()
         print(flush=True)
 
     if "baselines" in args.sections:
@@ -182,7 +182,6 @@ def main() -> None:
                     row[f"pcl_over_{library}"] = row["ours_pcl"] / theirs["steps_per_s"]
                 rows.append(row)
                 result["baselines"] = rows
-                result["loop"] = loop_rows
                 save()
         print(flush=True)
         if not any(have.values()):
