@@ -1,9 +1,12 @@
-"""The other side of the comparison: Stable-Baselines3 SAC (torch) and sbx SAC (JAX) on
-the same tasks and SAC settings, when the optional `baselines` extra is installed.
+"""The other side of the comparison: Stable-Baselines3 SAC (torch, on the CPU) and sbx
+SAC (JAX) on the same tasks and SAC settings, when the optional `baselines` extra is
+installed. A CPU comparison: on a GPU machine only sbx would use the GPU.
 
 Tasks: our DC motor through `GymGoalEnv` (a gymnasium view of any of our goal envs, the
-agent seeing obs ++ goal like ours), and gymnasium-robotics' PointMaze_UMaze-v3 with its
-dict observation flattened.
+agent seeing obs ++ goal like ours), and gymnasium-robotics' PointMaze_UMaze-v3 (native
+MuJoCo) with its dict observation flattened, against our MJX `point_maze/u`.
+What differs: ours relabels with HER (ratio 0.8) and keeps a 10^6 buffer; theirs is
+plain SAC with a 10^5 buffer, i.e. ours does at least their work per step.
 """
 
 from __future__ import annotations
@@ -47,28 +50,29 @@ class GymGoalEnv(gym.Env):
         size = int(self.env.observation_size) + self.env.goal_size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.action_size,), np.float32)
-        self._reset = jax.jit(self.env.reset)
-        self._step = jax.jit(self.env.step)
+        self._reset = jax.jit(lambda key: self._view(self.env.reset(key)))
+        self._step = jax.jit(lambda state, action: self._view(self.env.step(state, action)))
         self._key = jax.random.key(seed)
         self._state = None
 
-    def _observation(self) -> np.ndarray:
-        return np.asarray(jnp.concatenate([self._state.obs, self._state.info["goal"]]))
+    @staticmethod
+    def _view(state):
+        """The state and what gymnasium needs of it (fetched in one transfer)."""
+        return state, (jnp.concatenate([state.obs, state.info["goal"]]), state.reward,
+                       state.info["success"] > 0, state.info["truncation"] > 0)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
             self._key = jax.random.key(seed)
         self._key, key = jax.random.split(self._key)
-        self._state = self._reset(key)
-        return self._observation(), {}
+        self._state, (obs, *_) = self._reset(key)
+        return np.asarray(obs), {}
 
     def step(self, action):
-        self._state = self._step(self._state, jnp.asarray(action, jnp.float32))
-        info = jax.device_get(self._state.info)
-        success = bool(info["success"] > 0)
-        return (self._observation(), float(self._state.reward), success,
-                bool(info["truncation"] > 0), {"is_success": success})
+        self._state, view = self._step(self._state, jnp.asarray(action, jnp.float32))
+        obs, reward, success, truncated = jax.device_get(view)
+        return obs, float(reward), bool(success), bool(truncated), {"is_success": bool(success)}
 
 
 def sac_throughput(library: str, task: str, hidden: list[int], batch_size: int,

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from pcljax.config import resolve
-from pcljax.trainer import make_train, shard_runs, stack_hyperparameters
+from pcljax.trainer import make_train, run_keys, shard_runs, stack_hyperparameters
 
 #: SAC settings compared across libraries: (hidden layers, batch size, env steps per update)
 SAC_SETTINGS = {
@@ -51,7 +51,8 @@ def compiled_flops(fn: Callable, *args) -> float:
     analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
     if isinstance(analysis, list):  # older jax: one dict per device program
         analysis = analysis[0]
-    return float(analysis.get("flops", math.nan))
+    flops = float((analysis or {}).get("flops", math.nan))
+    return flops if flops > 0 else math.nan  # a backend that does not count reports 0
 
 
 @jax.jit
@@ -86,7 +87,7 @@ def _one_run(env: str, curriculum: str, settings: list[str]):
 
 def component_costs(env: str, config_name: str, peak_gflops: float, fused: int = 10) -> list:
     """Time, FLOPs and fraction of the matmul peak of the SAC update, the MDN update, one
-    goal proposal and one acting step, each at `config_name` on `env` (one run)."""
+    goal proposal and one acting step (per env), each at `config_name` on `env` (one run)."""
     config, trainer, run, hp = _one_run(env, "pcl", overrides(config_name))
     sac, cur = trainer.sac, trainer.curriculum
     B, Bm = config.sac.batch_size, config.pcl.mdn.batch_size
@@ -109,12 +110,14 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
     def mdn_update(state, key):
         return cur.model.update(state, mdn_batch, key, hp["mdn"])[0]
 
+    # inputs moved by the key, so no repeated call is loop-invariant work XLA could hoist
     def proposal(state, key):
-        return cur.propose(state, key, s0, policy, hp)[1]
+        start = s0 + 1e-3 * jax.random.normal(key, s0.shape)
+        return cur.propose(state, key, start, policy, hp)[1]
 
     def act(params, key):
         x = jnp.concatenate([run.env_state.obs, run.env_state.info["goal"]], axis=-1)
-        return sac.sample_action(params, x, key)[0]
+        return sac.sample_action(params, x + 1e-3 * jax.random.normal(key, x.shape), key)[0]
 
     rows = []
     for name, fn, arg, carries in (("sac_update", sac_update, run.sac, True),
@@ -122,6 +125,8 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
                                    ("goal_proposal", proposal, run.curriculum, False),
                                    ("act", act, run.sac.actor_params, False)):
         flops = compiled_flops(fn, arg, jax.random.key(0))
+        if name == "act":
+            flops /= config.num_envs  # per env step
 
         def repeated(arg, key, fn=fn, carries=carries):
             """`fused` calls in one program: an update carries its state on; any other
@@ -143,11 +148,11 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
 
 def flops_per_env_step(components: list, loop: dict) -> float:
     """The loop's FLOPs per env step (per run): SAC and MDN updates at their schedules,
-    a proposal per episode, one acting step per iteration over `num_envs` envs."""
+    a proposal per episode and the acting step."""
     by_name = {row["component"]: row["gflop"] * 1e9 for row in components}
     every = loop["schedule"]
     flops = (by_name["sac_update"] * every["gradient_steps"] / every["sac_train_every"]
-             + by_name["act"] / every["num_envs"])
+             + by_name["act"])
     if loop["curriculum"] == "pcl":
         flops += (by_name["mdn_update"] / every["mdn_train_every"]
                   + by_name["goal_proposal"] / every["episode_length"])
@@ -166,10 +171,11 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
                      overrides=[*overrides(config_name), *extra])
     trainer = make_train(config)
     period = math.lcm(trainer.train_period, trainer.learn_period or 1)
-    per_run = max(total_steps // seeds, trainer.env.episode_length, trainer.learning_starts // 4)
+    # at least one episode per run, so each timed chunk holds its goal proposals
+    per_run = max(total_steps // seeds, trainer.env.episode_length)
     iterations = -(-per_run // (period * config.num_envs)) * period
     hp = shard_runs(hp_batch(config) if hp_batch else stack_hyperparameters(config), seeds)
-    keys = shard_runs(jax.vmap(jax.random.key)(jnp.arange(seeds)), seeds)
+    keys = shard_runs(run_keys(config), seeds)
     t0 = time.perf_counter()
     state = jax.jit(trainer.init)(keys, hp)
     chunk = jax.jit(trainer.chunk, static_argnums=(2, 3), donate_argnums=0)
@@ -186,8 +192,8 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
     steps = seeds * iterations * config.num_envs
     return {"env": env, "config": config_name, "curriculum": curriculum, "runs": seeds,
             "hp_batch": hp_batch is not None,
-            "run_updates": "sequential" if trainer.sequential_updates and seeds > 1
-            else "vmapped", "steps_per_s": steps / seconds,
+            "run_updates": "sequential" if trainer.updates_sequentially(seeds) else "vmapped",
+            "steps_per_s": steps / seconds,
             "per_run_steps_per_s": steps / seconds / seeds, "compile_s": compile_s,
             "timed_steps": steps, "devices": len(jax.local_devices()),
             "schedule": {"sac_train_every": config.sac.train_every,

@@ -28,7 +28,8 @@ import time
 from pathlib import Path
 
 SECTIONS = ("peak", "components", "loop", "baselines")
-#: timed env steps (all runs together) per loop measurement, and per baseline measurement
+#: env steps (all runs together) timed per loop and per baseline measurement with
+#: --quick; four times as many without
 LOOP_STEPS = {"small": 3000, "medium": 1500, "paper": 700}
 BASELINE_STEPS = {"small": 1000, "medium": 500, "paper": 700}
 BASELINE_TASKS = ("dc_motor", "PointMaze_UMaze-v3")
@@ -125,7 +126,7 @@ def main() -> None:
         hp_batch = (lambda c: spread_hyperparameters(c, runs)) if spread else None
         row = measure.loop_throughput(env, curriculum, config, runs,
                                       int(LOOP_STEPS[config] * scale * 4), hp_batch, extra)
-        bound = measure.flops_per_env_step(costs(env, config), row)
+        bound = measure.flops_per_env_step(costs(env, config), row)  # NaN if uncounted
         row["bound_steps_per_s"] = peak["matmul_peak_gflops"] * 1e9 / bound
         row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]
         single = [r for r in loop_rows if (r["env"], r["config"], r["curriculum"], r["runs"],

@@ -31,7 +31,8 @@ def train(
     env: Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")] = None,
     curriculum: Annotated[str | None, typer.Option(help="uniform or pcl.")] = None,
     steps: Annotated[int | None, typer.Option(help="Env steps per run.")] = None,
-    seeds: Annotated[int | None, typer.Option(help="Runs with seeds seed..seed+K-1.")] = None,
+    seeds: Annotated[int | None, typer.Option(
+        help="Seeds seed..seed+K-1, for each combination of --vary.")] = None,
     seed: Annotated[int | None, typer.Option(help="First seed.")] = None,
     num_envs: Annotated[int | None, typer.Option(help="Parallel envs per run.")] = None,
     out: Annotated[Path | None, typer.Option(
@@ -59,13 +60,18 @@ def train(
     from pcljax.runner import run
 
     overrides = list(overrides or [])
+    varied = set()
     for item in vary or []:
         name, _, values = item.partition("=")
+        name = name.strip()
         try:
             numbers = [float(v) for v in values.split(",")]
         except ValueError:
             fail(f"--vary {item!r}: expected NAME=V1,V2,... with numbers")
-        overrides.append(f"vary.{name.strip()}={json.dumps(numbers)}")
+        if name in varied:
+            fail(f"--vary {name} is given twice: list all its values in one --vary")
+        varied.add(name)
+        overrides.append(f"vary.{name}={json.dumps(numbers)}")
     if strategy is not None:
         overrides.insert(0, f"pcl.strategy={strategy}")
     if adaptive_quantiles is not None:

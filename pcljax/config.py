@@ -53,7 +53,7 @@ class SACConfig:
 
 @dataclass(frozen=True)
 class ReplayConfig:
-    #: transitions stored per seed (over all parallel envs)
+    #: transitions stored per run (over all its parallel envs)
     capacity: int = 1_000_000
     #: fraction of each SAC batch relabelled with a future achieved goal (HER "future",
     #: k = 4). On by default: under sparse rewards and a held success rule SAC without
@@ -131,17 +131,18 @@ class TrainConfig:
     #: constructor arguments of the env, e.g. {"success_tolerance": 0.025}
     env_options: dict = field(default_factory=dict)
     curriculum: str = "uniform"
-    #: env steps per seed (per parallel env)
+    #: env steps per run (summed over its parallel envs)
     steps: int = 150_000
     seeds: int = 1
-    #: seed of the first run; run k uses seed + k
+    #: seed of the first run: each combination of `vary` runs seeds seed .. seed+seeds-1
     seed: int = 0
     num_envs: int = 1
     #: env steps (per env) between coverage evaluations
     eval_every: int = 5000
     #: how the SAC updates of a batch of runs execute: "vmapped" (one batched program),
-    #: "sequential" (one run after another) or "auto" (sequential on a CPU for large
-    #: networks, where batched matmuls were slower; see `trainer.sequential_sac_updates`)
+    #: "sequential" (one run after another; for a single device) or "auto" (sequential
+    #: on a single CPU device for large networks, where batched matmuls were slower;
+    #: see `trainer.sequential_sac_updates`)
     run_updates: str = "auto"
     sac: SACConfig = field(default_factory=SACConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
@@ -208,7 +209,11 @@ def variants(config: TrainConfig) -> list[tuple[dict, TrainConfig]]:
     for values in itertools.product(*(config.vary[name] for name in names)):
         setting = dict(zip(names, values, strict=True))
         data = apply_overrides(base, [f"{k}={json.dumps(v)}" for k, v in setting.items()])
-        out.append((setting, validate(from_dict(data))))
+        try:
+            out.append((setting, validate(from_dict(data))))
+        except ConfigError as error:
+            label = ", ".join(f"{k}={v}" for k, v in setting.items())
+            raise ConfigError(f"vary combination {label}: {error}") from None
     return out
 
 
@@ -242,6 +247,8 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if annotation is str:
         if not isinstance(value, str):
@@ -340,8 +347,44 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     return data
 
 
+#: varied names that only act under a static setting: (predicate, what it needs)
+VARY_NEEDS = {
+    "pcl.": (lambda c: c.curriculum == "pcl", "curriculum pcl"),
+    "pcl.beta": (lambda c: c.pcl.strategy == "multiweighted", "pcl.strategy multiweighted"),
+    **{f"pcl.{name}": (lambda c: c.pcl.adaptive_quantiles, "pcl.adaptive_quantiles")
+       for name in ("success_target", "alpha", "quantile_lr", "q_lower_min", "q_lower_max",
+                    "q_upper_min", "q_upper_max")},
+}
+
+
+def validate_vary(config: TrainConfig) -> None:
+    """`vary` names traced hyperparameters that act in this config, each with a list of
+    distinct finite numbers."""
+    for name, values in config.vary.items():
+        if name not in TRACED:
+            hint = (" (quote dotted names in TOML: \"sac.learning_rate\" = [...])"
+                    if isinstance(values, dict) else "")
+            raise ConfigError(f"vary: {name!r} is not a traced hyperparameter{hint}; "
+                              f"choose from {', '.join(TRACED)}")
+        if not (isinstance(values, list) and values and all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in values)):
+            raise ConfigError(f"vary.{name}: expected a non-empty list of finite numbers, "
+                              f"got {values!r}")
+        if len(set(values)) != len(values):
+            raise ConfigError(f"vary.{name}: values repeat in {values!r}")
+        for prefix, (acts, needs) in VARY_NEEDS.items():
+            if name.startswith(prefix) and not acts(config):
+                raise ConfigError(f"vary: {name} has no effect without {needs}")
+
+
 def validate(config: TrainConfig) -> TrainConfig:
-    """Reject values that cannot run, with the field named; return the config."""
+    """Reject values that cannot run, with the field named; return the config. With
+    `vary`, every combination is checked as the config its runs use."""
+    if config.vary:
+        validate_vary(config)
+        variants(config)  # each combination is checked as the config of its runs
+        return config
     sac, replay, pcl = config.sac, config.replay, config.pcl
     mdn = pcl.mdn
 
@@ -419,15 +462,6 @@ def validate(config: TrainConfig) -> TrainConfig:
     for name in ("lambda1", "lambda2", "lambda3"):
         require(getattr(mdn, name) >= 0, f"pcl.mdn.{name} must be >= 0")
     require(mdn.kl_samples > 0, f"pcl.mdn.kl_samples must be > 0, got {mdn.kl_samples}")
-    for name, values in config.vary.items():
-        require(name in TRACED, f"vary: {name!r} is not a traced hyperparameter; "
-                f"choose from {', '.join(TRACED)}")
-        require(isinstance(values, list) and len(values) > 0
-                and all(isinstance(v, int | float) and not isinstance(v, bool)
-                        for v in values),
-                f"vary.{name}: expected a non-empty list of numbers, got {values!r}")
-    if config.vary:
-        variants(config)  # each combination must be a valid config on its own
     return config
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -42,12 +43,12 @@ def coverage_groups(run: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
     table = io.read_runs(run)
     if not table or not table[0]["vary"]:
         return [(label, steps, coverage)]
-    members: dict[str, list[int]] = {}
-    for entry in table:
-        setting = ", ".join(f"{name}={value:g}" for name, value in entry["vary"].items())
-        members.setdefault(setting, []).append(entry["run"])
-    return [(f"{label} {setting}", steps, coverage[:, runs])
-            for setting, runs in members.items()]
+    seeds = sum(entry["vary"] == table[0]["vary"] for entry in table)
+    groups = []
+    for first in range(0, len(table), seeds):  # variant-major: `seeds` runs per variant
+        setting = ", ".join(f"{name}={value:g}" for name, value in table[first]["vary"].items())
+        groups.append((f"{label} {setting}", steps, coverage[:, first:first + seeds]))
+    return groups
 
 
 def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Path]:
@@ -55,8 +56,8 @@ def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Pa
     seeds, and each seed's own curve."""
     fig, ax = plt.subplots(figsize=(6.4, 4))
     groups = [group for run in runs for group in coverage_groups(run)]
-    for color, (label, steps, coverage) in zip(
-            plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4, groups, strict=False):
+    colors = itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])
+    for color, (label, steps, coverage) in zip(colors, groups, strict=False):
         ax.plot(steps, coverage.mean(axis=1), color=color, label=label)
         ax.fill_between(steps, coverage.min(axis=1), coverage.max(axis=1), color=color,
                         alpha=0.2)
@@ -72,7 +73,8 @@ def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Pa
 
 
 def chosen_goals(run: Path) -> np.ndarray:
-    """Every goal chosen at an episode start over the run, all seeds: [N, G]."""
+    """Every goal chosen at an episode start over the run folder, all its runs (seeds
+    and `vary` combinations) pooled: [N, G]."""
     goals = [g for r in io.read_metrics(run) for seed in r["chosen_goals"] for g in seed]
     return np.asarray(goals, dtype=float)
 

@@ -13,30 +13,18 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from pcljax import io
 from pcljax import replay as rb
-from pcljax.config import TrainConfig, variants
-from pcljax.trainer import Trainer, make_train, shard_runs, stack_hyperparameters
+from pcljax.config import TrainConfig
+from pcljax.trainer import (
+    Trainer,
+    make_train,
+    run_keys,
+    run_table,
+    shard_runs,
+    stack_hyperparameters,
+)
 
 #: summaries logged per evaluation as one value per run
 PER_RUN = ("coverage", "episodes", "train_success_rate", "train_return")
-
-
-def run_seeds(config: TrainConfig) -> np.ndarray:
-    """The seed of each run: config.seed, config.seed + 1, ... for every variant of
-    `config.vary` alike, so variants are compared on the same seeds."""
-    seeds = np.arange(config.seed, config.seed + config.seeds)
-    return np.tile(seeds, config.runs // config.seeds)
-
-
-def run_keys(config: TrainConfig) -> jax.Array:
-    """One PRNG key per run, from `run_seeds`."""
-    return jax.vmap(jax.random.key)(run_seeds(config))
-
-
-def run_table(config: TrainConfig) -> list[dict]:
-    """What distinguishes each run: its seed and its values of the varied hyperparameters."""
-    settings = [setting for setting, _ in variants(config) for _ in range(config.seeds)]
-    return [{"run": r, "seed": int(seed), "vary": setting}
-            for r, (seed, setting) in enumerate(zip(run_seeds(config), settings, strict=True))]
 
 
 def chosen_goals(summary: dict) -> list[list]:

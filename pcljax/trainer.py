@@ -87,7 +87,8 @@ def sequential_sac_updates(config: TrainConfig, obs_size: int, env: GoalEnv) -> 
         return config.run_updates == "sequential"
     widths = [obs_size + env.goal_size + env.action_size, *config.sac.hidden, 1]
     macs = sum(a * b for a, b in zip(widths, widths[1:], strict=False))
-    return (jax.default_backend() == "cpu"
+    # one CPU device only: a map over a run axis sharded across devices would gather it
+    return (jax.default_backend() == "cpu" and len(jax.local_devices()) == 1
             and config.sac.batch_size * macs >= SEQUENTIAL_UPDATE_SIZE)
 
 
@@ -110,14 +111,31 @@ def where_tree(mask: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree.map(select, new, old)
 
 
-def stack_hyperparameters(config: TrainConfig, runs: int | None = None) -> dict:
-    """Traced hyperparameters with a leading run axis: by default `config.runs` runs,
-    variant-major (run r has variant r // seeds of `config.vary`); with `runs` given,
-    the config's own values broadcast to that many runs."""
-    if runs is not None:
-        return jax.tree.map(lambda v: jnp.full((runs,), v), hyperparameters(config))
+# The run order of a batch, in one place: variant-major, seed fastest. Run r has
+# variant r // seeds of `config.vary` and seed config.seed + r % seeds, so every
+# variant is trained on the same seeds.
+def stack_hyperparameters(config: TrainConfig) -> dict:
+    """Traced hyperparameters of the `config.runs` runs, leading axis = run."""
     per_variant = [hyperparameters(c) for _, c in variants(config)]
     return jax.tree.map(lambda *v: jnp.repeat(jnp.stack(v), config.seeds), *per_variant)
+
+
+def run_seeds(config: TrainConfig) -> np.ndarray:
+    """The seed of each run."""
+    seeds = np.arange(config.seed, config.seed + config.seeds)
+    return np.tile(seeds, config.runs // config.seeds)
+
+
+def run_keys(config: TrainConfig) -> jax.Array:
+    """One PRNG key per run, from `run_seeds`."""
+    return jax.vmap(jax.random.key)(run_seeds(config))
+
+
+def run_table(config: TrainConfig) -> list[dict]:
+    """What distinguishes each run: its seed and its values of the varied hyperparameters."""
+    settings = [setting for setting, _ in variants(config) for _ in range(config.seeds)]
+    return [{"run": r, "seed": int(seed), "vary": setting}
+            for r, (seed, setting) in enumerate(zip(run_seeds(config), settings, strict=True))]
 
 
 class Trainer:
@@ -154,7 +172,8 @@ class Trainer:
         self.learning_starts = max(sac_cfg.warmup_steps, sac_cfg.batch_size)
         self.iterations_per_eval = config.eval_every // E
         self.evaluate = make_evaluate(env, self.sac.deterministic_action)
-        self.use_her = config.replay.her_ratio > 0
+        # HER's relabelling is compiled in if any run of the batch relabels
+        self.use_her = any(c.replay.her_ratio > 0 for _, c in variants(config))
         self.sequential_updates = sequential_sac_updates(config, self.obs_size, env)
 
     # ------------------------------------------------------------------- pieces
@@ -237,12 +256,17 @@ class Trainer:
         sac_state, metrics = jax.lax.scan(one, sac_state, (batches, keys))
         return sac_state, jax.tree.map(jnp.mean, metrics)
 
+    def updates_sequentially(self, runs: int) -> bool:
+        """Whether a batch of `runs` runs updates SAC one run after another (only for
+        several runs: a map over a single run was slower than the plain update)."""
+        return self.sequential_updates and runs > 1
+
     def _train_all_sac(self, runs: RunState, key: jax.Array, hp: dict):
         """SAC updates of every run: minibatches are drawn vmapped over runs; the
         updates are vmapped too, or (`sequential_updates`) done one run after another."""
         batch_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(key), 1, 0)
         batches = jax.vmap(self._sac_batches)(runs.replay, batch_keys, hp)
-        if self.sequential_updates and key.shape[0] > 1:  # (a map over one run was slower)
+        if self.updates_sequentially(key.shape[0]):
             return jax.lax.map(lambda args: self._sac_updates(*args),
                                (runs.sac, batches, update_keys, hp))
         return jax.vmap(self._sac_updates)(runs.sac, batches, update_keys, hp)
@@ -271,7 +295,13 @@ class Trainer:
                         jnp.zeros((E, self.env.action_size)))
 
     def init(self, keys: jax.Array, hp: dict) -> TrainState:
-        """K fresh runs from K keys and hyperparameters with a leading axis K."""
+        """K fresh runs from K keys and hyperparameters with a leading axis K
+        (`run_keys(config)` and `stack_hyperparameters(config)` give them)."""
+        counts = {int(leaf.shape[0]) for leaf in jax.tree.leaves(hp)}
+        if counts != {keys.shape[0]}:
+            raise ConfigError(f"{keys.shape[0]} run keys for hyperparameters of "
+                              f"{sorted(counts)} runs: use run_keys(config) with "
+                              "stack_hyperparameters(config)")
         runs = jax.vmap(self._init_run)(keys, hp)
         return TrainState(runs, jnp.zeros((), jnp.int32))
 

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -39,6 +40,14 @@ def refuse(runner, tmp_path, *args, match):
     (["--vary", "sac.batch_size=1,2"], "not a traced hyperparameter"),
     (["--vary", "sac.gamma=0.9,1.5"], "sac.gamma must be in [0, 1)"),
     (["--vary", "sac.tau=fast"], "expected NAME=V1,V2,... with numbers"),
+    (["--vary", "sac.tau=0.01,0.01"], "values repeat"),
+    (["--vary", "sac.tau=0.01", "--vary", "sac.tau=0.02"], "given twice"),
+    (["--vary", "sac.learning_rate=1e-3,inf"], "finite numbers"),
+    (["--set", "sac.learning_rate=Infinity"], "expected a finite number"),
+    (["--vary", "pcl.q_lower=0.1,0.2"], "has no effect without curriculum pcl"),
+    (["--curriculum", "pcl", "--vary", "pcl.beta1=1,2"], "without pcl.strategy multiweighted"),
+    (["--curriculum", "pcl", "--vary", "pcl.q_upper=0.5,0.95", "--set", "pcl.q_lower=0.6"],
+     "vary combination pcl.q_upper=0.5: pcl.q_lower (0.6) must be below"),
 ])
 def test_refusals(runner, tmp_path, args, match):
     refuse(runner, tmp_path, *args, match=match)
@@ -53,6 +62,19 @@ def test_malformed_and_unknown_config_files(runner, tmp_path):
     refuse(runner, tmp_path, "--config", str(unknown), match="unknown config key 'sac.width'")
     refuse(runner, tmp_path, "--config", str(tmp_path / "missing.toml"),
            match="cannot read config file")
+
+
+def test_vary_in_a_config_file(runner, tmp_path):
+    unquoted = tmp_path / "unquoted.toml"
+    unquoted.write_text("[vary]\nsac.learning_rate = [1e-3, 3e-4]\n")
+    refuse(runner, tmp_path, "--config", str(unquoted), match="quote dotted names in TOML")
+    quoted = tmp_path / "quoted.toml"
+    quoted.write_text('seeds = 2\ncurriculum = "pcl"\n[pcl]\nq_lower = 0.95\n'
+                      '[vary]\n"pcl.q_upper" = [0.97, 0.99]\n"sac.tau" = [0.01, 0.02, 0.03]\n')
+    from pcljax.config import resolve
+
+    config = resolve(quoted)  # the base q_upper (0.9) is below q_lower, but no run uses it
+    assert config.runs == 2 * 2 * 3
 
 
 def test_non_empty_run_folder_is_kept(runner, tmp_path):
@@ -85,6 +107,14 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
     for r in records:
         assert len(r["coverage"]) == 4 and r["env_steps_per_s"] > 0
         assert len(r["chosen_goals"]) == 4
+    from pcljax.plots import coverage_groups
+
+    groups = coverage_groups(out)
+    assert [label.split(" ")[-1] for label, _, _ in groups] == ["sac.tau=0.005", "sac.tau=0.02"]
+    coverage = [r["coverage"] for r in records]
+    for index, (_, steps, values) in enumerate(groups):
+        assert list(steps) == [400, 800]
+        np.testing.assert_array_equal(values, np.array(coverage)[:, 2 * index:2 * index + 2])
     assert (out / "checkpoint.msgpack").stat().st_size > 0
     assert (out / "coverage.png").stat().st_size > 0 and (out / "goals.pdf").exists()
     figures = tmp_path / "figures"

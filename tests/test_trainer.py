@@ -9,7 +9,14 @@ import pytest
 
 from pcljax import replay as rb
 from pcljax.config import ConfigError, resolve
-from pcljax.trainer import make_train, schedule, stack_hyperparameters
+from pcljax.trainer import (
+    make_train,
+    run_keys,
+    run_seeds,
+    run_table,
+    schedule,
+    stack_hyperparameters,
+)
 
 
 @pytest.fixture(scope="module")
@@ -32,24 +39,53 @@ def test_same_seed_reproduces_and_seeds_differ(trained):
 
 
 def test_varied_hyperparameters_share_one_program(trained, tiny_overrides):
-    """A batch over two learning rates: its lr-1e-3 run is the plain run of that seed
-    (so runs do not leak into each other) and its other run differs."""
-    config = resolve(overrides=tiny_overrides + ["vary.sac.learning_rate=[0.001, 0.004]",
-                                                 "vary.pcl.q_lower=[0.1]"],
-                     steps=800, seeds=1)
-    assert config.runs == 2
+    """A batch over two learning rates x two seeds: its lr-1e-3 seed-0 run is the plain
+    run of that seed (runs do not leak into each other) and the lr-4e-3 one differs."""
+    config = resolve(overrides=tiny_overrides + ["vary.sac.learning_rate=[0.001, 0.004]"],
+                     steps=800, seeds=2)
+    assert config.runs == 4
     hp = stack_hyperparameters(config)
-    np.testing.assert_allclose(hp["sac"]["learning_rate"], [1e-3, 4e-3])
-    np.testing.assert_allclose(hp["pcl"]["q_lower"], [0.1, 0.1])
-    np.testing.assert_allclose(hp["sac"]["gamma"], [0.99, 0.99])
+    np.testing.assert_allclose(hp["sac"]["learning_rate"], [1e-3, 1e-3, 4e-3, 4e-3])
+    np.testing.assert_array_equal(run_seeds(config), [0, 1, 0, 1])
     trainer = make_train(config)
-    keys = jax.vmap(jax.random.key)(jnp.array([0, 0]))
-    _, metrics = jax.jit(trainer.train)(keys, hp)
-    _, _, plain = trained  # run 0: seed 0 at the default learning rate 1e-3
-    np.testing.assert_allclose(metrics["critic_loss"][:, 0], plain["critic_loss"][:, 0],
-                               rtol=1e-4)
-    np.testing.assert_array_equal(metrics["coverage"][:, 0], plain["coverage"][:, 0])
-    assert not np.allclose(metrics["critic_loss"][:, 1], metrics["critic_loss"][:, 0])
+    _, metrics = jax.jit(trainer.train)(run_keys(config), hp)
+    _, _, plain = trained  # runs 0 and 1: seeds 0 and 1 at the default learning rate 1e-3
+    for run in (0, 1):
+        np.testing.assert_allclose(metrics["critic_loss"][:, run],
+                                   plain["critic_loss"][:, run], rtol=1e-4)
+        np.testing.assert_array_equal(metrics["coverage"][:, run], plain["coverage"][:, run])
+    assert not np.allclose(metrics["critic_loss"][:, 2], metrics["critic_loss"][:, 0])
+
+
+def test_run_order_of_a_grid(tiny_overrides):
+    """Variant-major, the last varied name fastest, seeds fastest of all; hyperparameters,
+    seeds and the run table agree."""
+    config = resolve(overrides=tiny_overrides + ["vary.sac.learning_rate=[0.001, 0.004]",
+                                                 "vary.sac.tau=[0.01, 0.02]"], seeds=2)
+    hp = stack_hyperparameters(config)
+    np.testing.assert_allclose(hp["sac"]["learning_rate"], [1e-3] * 4 + [4e-3] * 4)
+    np.testing.assert_allclose(hp["sac"]["tau"], [0.01, 0.01, 0.02, 0.02] * 2)
+    table = run_table(config)
+    assert [r["seed"] for r in table] == [0, 1] * 4
+    for r, entry in enumerate(table):
+        assert entry["run"] == r
+        assert entry["vary"] == {"sac.learning_rate": float(hp["sac"]["learning_rate"][r]),
+                                 "sac.tau": pytest.approx(float(hp["sac"]["tau"][r]))}
+
+
+def test_init_refuses_mismatched_keys(tiny_config):
+    trainer = make_train(tiny_config)
+    with pytest.raises(ConfigError, match="run keys for hyperparameters of"):
+        trainer.init(jax.vmap(jax.random.key)(jnp.arange(2)), stack_hyperparameters(tiny_config))
+
+
+def test_sequential_updates_only_for_large_networks_on_one_cpu():
+    paper = resolve(overrides=["sac.hidden=[400, 600, 600]", "sac.batch_size=900"])
+    assert make_train(paper).sequential_updates  # 5.4e8 multiply-adds per update
+    assert not make_train(resolve()).sequential_updates  # [256, 256] / 256: 1.7e7
+    forced = dataclasses.replace(resolve(), run_updates="sequential")
+    assert make_train(forced).updates_sequentially(3)
+    assert not make_train(forced).updates_sequentially(1)
 
 
 def test_sequential_updates_match_vmapped(trained, tiny_config):
