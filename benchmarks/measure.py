@@ -1,8 +1,11 @@
 """Our side of the benchmark suite: this machine's matmul peak, the time and FLOPs of each
 compiled update (the roofline), and env steps/s of the full training loop.
 
-FLOPs come from XLA's cost analysis of the compiled single call (a `lax.scan` body is
-counted once there, so fused loops are timed but never used for counting).
+FLOPs are the matmul FLOPs of the program, counted from its jaxpr (2 x M x N x K per
+`dot_general`, times any batch dimensions and scan lengths): the same count on every
+backend (XLA's own cost analysis leaves out the GPU's library matmuls), and the work
+the matmul peak bounds. Elementwise work is not counted, so "of peak" is a fraction of
+the matmul ceiling.
 """
 
 from __future__ import annotations
@@ -46,13 +49,27 @@ def best_seconds(fn: Callable[[], object], repeats: int = 5) -> float:
     return best
 
 
-def compiled_flops(fn: Callable, *args) -> float:
-    """FLOPs of one call of `jax.jit(fn)(*args)` from XLA's cost analysis."""
-    analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
-    if isinstance(analysis, list):  # older jax: one dict per device program
-        analysis = analysis[0]
-    flops = float((analysis or {}).get("flops", math.nan))
-    return flops if flops > 0 else math.nan  # a backend that does not count reports 0
+def _jaxpr_matmul_flops(jaxpr) -> float:
+    total = 0.0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            (lhs_contract, _), (lhs_batch, _) = eqn.params["dimension_numbers"]
+            lhs, rhs = (v.aval.shape for v in eqn.invars)
+            out = eqn.outvars[0].aval.shape
+            total += 2.0 * math.prod(out) * math.prod(lhs[d] for d in lhs_contract)
+            del rhs, lhs_batch  # the output shape already holds the batch dims
+        repeats = eqn.params.get("length", 1) if eqn.primitive.name == "scan" else 1
+        subs = list(jax.extend.core.jaxprs_in_params(eqn.params))
+        if eqn.primitive.name == "cond":  # the costliest branch
+            total += max((_jaxpr_matmul_flops(j) for j in subs), default=0.0)
+        else:
+            total += repeats * sum(_jaxpr_matmul_flops(j) for j in subs)
+    return total
+
+
+def matmul_flops(fn: Callable, *args) -> float:
+    """Matmul FLOPs of one call of `fn(*args)`, from its jaxpr (see the module doc)."""
+    return _jaxpr_matmul_flops(jax.make_jaxpr(fn)(*args).jaxpr)
 
 
 @jax.jit
@@ -124,7 +141,7 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
                                    ("mdn_update", mdn_update, run.curriculum.mdn, True),
                                    ("goal_proposal", proposal, run.curriculum, False),
                                    ("act", act, run.sac.actor_params, False)):
-        flops = compiled_flops(fn, arg, jax.random.key(0))
+        flops = matmul_flops(fn, arg, jax.random.key(0))
         if name == "act":
             flops /= config.num_envs  # per env step
 
