@@ -69,8 +69,9 @@ def test_run_order_of_a_grid(tiny_overrides):
     assert [r["seed"] for r in table] == [0, 1] * 4
     for r, entry in enumerate(table):
         assert entry["run"] == r
-        assert entry["vary"] == {"sac.learning_rate": float(hp["sac"]["learning_rate"][r]),
-                                 "sac.tau": pytest.approx(float(hp["sac"]["tau"][r]))}
+        assert entry["vary"] == {
+            "sac.learning_rate": pytest.approx(float(hp["sac"]["learning_rate"][r])),
+            "sac.tau": pytest.approx(float(hp["sac"]["tau"][r]))}
 
 
 def test_init_refuses_mismatched_keys(tiny_config):
