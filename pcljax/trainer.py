@@ -81,8 +81,8 @@ SEQUENTIAL_UPDATE_SIZE = 1e8
 def sequential_sac_updates(config: TrainConfig, obs_size: int, env: GoalEnv) -> bool:
     """Whether SAC updates of the runs go one after another (`lax.map`) rather than
     vmapped: on a CPU each large update already keeps every core busy, and XLA's batched
-    matmuls ran ~10% below its plain ones (paper-like config: 101 vs 91 ms per run per
-    update at 4 runs, `benchmarks/run.py`); on accelerators batching wins."""
+    matmuls ran below its plain ones (paper config on 2 cores, `benchmarks/run.py` loop
+    rows: square21 maze, 4 runs, 136 vs 96 env steps/s); on accelerators batching wins."""
     if config.run_updates != "auto":
         return config.run_updates == "sequential"
     widths = [obs_size + env.goal_size + env.action_size, *config.sac.hidden, 1]
