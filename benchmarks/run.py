@@ -121,6 +121,11 @@ def main() -> None:
 
     loop_rows: list[dict] = []
 
+    def one_run_row(env: str, config: str, curriculum: str) -> dict | None:
+        """The plain single-run row already measured for this env/config/curriculum."""
+        return next((r for r in loop_rows if (r["env"], r["config"], r["curriculum"], r["runs"],
+                     r["hp_batch"]) == (env, config, curriculum, 1, False)), None)
+
     def loop(env: str, config: str, curriculum: str, runs: int, spread: bool = False,
              extra: tuple[str, ...] = ()):
         hp_batch = (lambda c: spread_hyperparameters(c, runs)) if spread else None
@@ -129,10 +134,8 @@ def main() -> None:
         bound = measure.flops_per_env_step(costs(env, config), row)  # NaN if uncounted
         row["bound_steps_per_s"] = peak["matmul_peak_gflops"] * 1e9 / bound
         row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]
-        single = [r for r in loop_rows if (r["env"], r["config"], r["curriculum"], r["runs"],
-                                           r["hp_batch"]) == (env, config, curriculum, 1, False)
-                  and r["run_updates"] == "vmapped"]
-        row["vs_one_run"] = row["steps_per_s"] / single[0]["steps_per_s"] if single else None
+        single = one_run_row(env, config, curriculum)  # one run always updates vmapped
+        row["vs_one_run"] = row["steps_per_s"] / single["steps_per_s"] if single else None
         if not loop_rows:
             print(table([], LOOP_COLUMNS), flush=True)
         loop_rows.append(row)
@@ -167,10 +170,8 @@ def main() -> None:
             for config in args.baseline_configs:
                 row = {"task": task, "config": config}
                 for curriculum in ("uniform", "pcl"):
-                    done = [r for r in loop_rows if (r["env"], r["config"], r["curriculum"],
-                            r["runs"], r["hp_batch"]) == (ours_env, config, curriculum, 1,
-                                                          False)]
-                    ours = done[0] if done else loop(ours_env, config, curriculum, 1)
+                    ours = (one_run_row(ours_env, config, curriculum)
+                            or loop(ours_env, config, curriculum, 1))
                     row[f"ours_{curriculum}"] = ours["steps_per_s"]
                 settings = measure.SAC_SETTINGS[config]
                 for library in ("sb3", "sbx"):
