@@ -1,6 +1,7 @@
-"""`pcljax` command line: `pcljax train ...`.
+"""`pcljax` command line: `train`, `eval`, `plot` and `config show/list`.
 
-Every refusal is one line on stderr and exit status 2, with nothing written.
+Every refusal is one line on stderr and exit status 2, with nothing written. A run
+stopped by Ctrl-C exits 130 after its checkpoint; a diverged run exits 1.
 """
 
 from __future__ import annotations
@@ -14,11 +15,13 @@ import typer
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Goal-conditioned RL with probabilistic curriculum learning, in JAX.")
+config_app = typer.Typer(no_args_is_help=True, help="Inspect configs.")
+app.add_typer(config_app, name="config")
 
 
-def fail(message: str) -> None:
+def fail(message: str, code: int = 2) -> None:
     typer.echo(f"pcljax: error: {message}", err=True)
-    raise typer.Exit(2)
+    raise typer.Exit(code)
 
 
 @app.callback()
@@ -26,38 +29,29 @@ def _root() -> None:
     """Goal-conditioned RL with probabilistic curriculum learning, in JAX."""
 
 
-@app.command()
-def train(
-    env: Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")] = None,
-    curriculum: Annotated[str | None, typer.Option(help="uniform or pcl.")] = None,
-    steps: Annotated[int | None, typer.Option(help="Env steps per run.")] = None,
-    seeds: Annotated[int | None, typer.Option(
-        help="Seeds seed..seed+K-1, for each combination of --vary.")] = None,
-    seed: Annotated[int | None, typer.Option(help="First seed.")] = None,
-    num_envs: Annotated[int | None, typer.Option(help="Parallel envs per run.")] = None,
-    out: Annotated[Path | None, typer.Option(
-        help="Run folder (default runs/<env>-<curriculum>-<time>).")] = None,
-    config: Annotated[Path | None, typer.Option(help="TOML or JSON config file.")] = None,
-    strategy: Annotated[str | None, typer.Option(
-        help="PCL selection strategy: uniform, weighted or multiweighted.")] = None,
-    adaptive_quantiles: Annotated[bool | None, typer.Option(
-        "--adaptive-quantiles/--static-quantiles", help="PCL adaptive quantiles.")] = None,
-    overrides: Annotated[list[str] | None, typer.Option(
-        "--set", help="Override any config field: --set sac.learning_rate=1e-3 (repeatable).")
-    ] = None,
-    vary: Annotated[list[str] | None, typer.Option(
-        help="Vary a traced hyperparameter across runs, all in one compiled program: "
-             "--vary sac.learning_rate=1e-3,3e-4 (repeatable; runs = seeds x combinations)."
-    )] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace a non-empty run folder.")] = False,
-    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
-) -> None:
-    """Train K runs of SAC with a goal curriculum; write config, metrics and checkpoint."""
-    import time
+EnvOption = Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")]
+CurriculumOption = Annotated[str | None, typer.Option(help="uniform or pcl.")]
+StepsOption = Annotated[int | None, typer.Option(help="Env steps per run.")]
+SeedsOption = Annotated[int | None, typer.Option(
+    help="Seeds seed..seed+K-1, for each combination of --vary.")]
+SeedOption = Annotated[int | None, typer.Option(help="First seed.")]
+NumEnvsOption = Annotated[int | None, typer.Option(help="Parallel envs per run.")]
+ConfigOption = Annotated[Path | None, typer.Option(
+    help="TOML or JSON config file, or the name of a packaged one (pcljax config list).")]
+StrategyOption = Annotated[str | None, typer.Option(
+    help="PCL selection strategy: uniform, weighted or multiweighted.")]
+AdaptiveOption = Annotated[bool | None, typer.Option(
+    "--adaptive-quantiles/--static-quantiles", help="PCL adaptive quantiles.")]
+SetOption = Annotated[list[str] | None, typer.Option(
+    "--set", help="Override any config field: --set sac.learning_rate=1e-3 (repeatable).")]
+VaryOption = Annotated[list[str] | None, typer.Option(
+    help="Vary a traced hyperparameter across runs, all in one compiled program: "
+         "--vary sac.learning_rate=1e-3,3e-4 (repeatable; runs = seeds x combinations).")]
 
-    from pcljax import io
+
+def resolve_options(config, overrides, vary, strategy, adaptive_quantiles, **fields):
+    """The config the options describe; refuses bad input (exit 2)."""
     from pcljax.config import ConfigError, resolve
-    from pcljax.runner import run
 
     overrides = list(overrides or [])
     varied = set()
@@ -77,17 +71,157 @@ def train(
     if adaptive_quantiles is not None:
         overrides.insert(0, f"pcl.adaptive_quantiles={str(adaptive_quantiles).lower()}")
     try:
-        cfg = resolve(config, overrides, env=env, curriculum=curriculum, steps=steps,
-                      seeds=seeds, seed=seed, num_envs=num_envs)
-        if out is None:
-            out = Path("runs") / f"{cfg.env.replace('/', '-')}-{cfg.curriculum}-" \
-                f"{time.strftime('%Y%m%d-%H%M%S')}"
-        io.prepare_run_dir(out, overwrite)
-        from pcljax.trainer import make_train
-        trainer = make_train(cfg)  # refuses an unknown env/curriculum before writing
-    except (ConfigError, io.RunDirError, ValueError) as error:
+        return resolve(config, overrides, **fields)
+    except ConfigError as error:
         fail(str(error))
-    run(cfg, out, overwrite=overwrite, progress=progress, trainer=trainer)
+
+
+def tensorboard_choice(tensorboard: bool | None) -> bool | None:
+    from pcljax.runner import tensorboard_available
+
+    if tensorboard and not tensorboard_available():
+        fail("--tensorboard needs tensorboardX: pip install 'pcljax[tensorboard]'")
+    return tensorboard
+
+
+@app.command()
+def train(
+    env: EnvOption = None,
+    curriculum: CurriculumOption = None,
+    steps: StepsOption = None,
+    seeds: SeedsOption = None,
+    seed: SeedOption = None,
+    num_envs: NumEnvsOption = None,
+    out: Annotated[Path | None, typer.Option(
+        help="Run folder (default runs/<env>-<curriculum>-<time>).")] = None,
+    config: ConfigOption = None,
+    strategy: StrategyOption = None,
+    adaptive_quantiles: AdaptiveOption = None,
+    overrides: SetOption = None,
+    vary: VaryOption = None,
+    resume: Annotated[Path | None, typer.Option(
+        help="Continue the stopped run in this folder from its newest checkpoint (takes "
+             "no config options).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace a non-empty run folder.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+    tensorboard: Annotated[bool | None, typer.Option(
+        "--tensorboard/--no-tensorboard",
+        help="TensorBoard events in RUN/tensorboard (default: if tensorboardX is installed).")
+    ] = None,
+) -> None:
+    """Train K runs of SAC with a goal curriculum; write config, metrics, checkpoints and
+    the coverage plot."""
+    import time
+
+    from pcljax import io, runner
+    from pcljax.config import ConfigError
+
+    tensorboard = tensorboard_choice(tensorboard)
+    if resume is not None:
+        given = [name for name, value in dict(
+            env=env, curriculum=curriculum, steps=steps, seeds=seeds, seed=seed,
+            num_envs=num_envs, out=out, config=config, strategy=strategy,
+            adaptive_quantiles=adaptive_quantiles, set=overrides, vary=vary).items()
+            if value] + (["overwrite"] if overwrite else [])
+        if given:
+            fail(f"--resume continues the run with its own config; drop --{given[0]}")
+        try:
+            records = runner.resume(resume, progress=progress, tensorboard=tensorboard)
+            cfg = io.open_run(resume)
+        except (io.RunDirError, ConfigError, ValueError) as error:
+            fail(str(error))
+        except runner.DivergedError as error:
+            fail(str(error), code=1)
+    else:
+        cfg = resolve_options(config, overrides, vary, strategy, adaptive_quantiles,
+                              env=env, curriculum=curriculum, steps=steps, seeds=seeds,
+                              seed=seed, num_envs=num_envs)
+        try:
+            if out is None:
+                out = Path("runs") / f"{cfg.env.replace('/', '-')}-{cfg.curriculum}-" \
+                    f"{time.strftime('%Y%m%d-%H%M%S')}"
+            io.prepare_run_dir(out, overwrite)
+            from pcljax.trainer import make_train
+            trainer = make_train(cfg)  # refuses an unknown env/curriculum before writing
+        except (ConfigError, io.RunDirError, ValueError) as error:
+            fail(str(error))
+        try:
+            records = runner.run(cfg, out, overwrite=overwrite, progress=progress,
+                                 trainer=trainer, tensorboard=tensorboard)
+        except runner.DivergedError as error:
+            fail(str(error), code=1)
+    if not runner.finished(cfg, records):
+        raise typer.Exit(130)
+
+
+def parse_goals(items: list[str]) -> list[list[float]]:
+    try:
+        return [[float(x) for x in item.split(",")] for item in items]
+    except ValueError:
+        fail(f"--goals {items}: expected numbers, one goal per --goals (x or x,y)")
+
+
+@app.command(name="eval")
+def evaluate(
+    run: Annotated[Path, typer.Argument(help="Run folder with a checkpoint.")],
+    goals: Annotated[list[str] | None, typer.Option(
+        help="A goal to evaluate, 'x' or 'x,y' (repeatable; default: the env's "
+             "evaluation goals).")] = None,
+    attempts: Annotated[int | None, typer.Option(
+        help="Attempts per goal (default: the env's, 4).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the evaluation episodes.")] = 0,
+    trajectories: Annotated[Path | None, typer.Option(
+        "--trajectories", "--video",
+        help="Also draw the episodes' paths (over the maze walls) into this PNG/PDF stem, "
+             "e.g. RUN/trajectories.")] = None,
+    run_index: Annotated[int, typer.Option("--run", help="Which run's paths to draw.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+) -> None:
+    """Load the newest checkpoint and report coverage per goal for every run."""
+    import numpy as np
+
+    from pcljax import io, plots, runner
+
+    if trajectories is not None:
+        for path in plots.figure_paths(trajectories):
+            if path.exists():
+                fail(f"{path} exists: choose another --trajectories stem")
+    try:
+        config = io.open_run(run)
+        if not 0 <= run_index < config.runs:
+            fail(f"--run {run_index}: the folder has runs 0..{config.runs - 1}")
+        report = runner.evaluate_checkpoint(
+            run, None if not goals else parse_goals(goals), attempts, seed,
+            record=trajectories is not None)
+    except (io.RunDirError, ValueError) as error:
+        fail(str(error))
+    per_goal = report["success"].mean(axis=2)  # [K, N]
+    if as_json:
+        typer.echo(json.dumps({"step": report["step"], "attempts": report["attempts"],
+                               "goals": report["goals"].tolist(),
+                               "coverage_per_goal": per_goal.tolist(),
+                               "coverage": per_goal.mean(axis=1).tolist()}))
+    else:
+        runs = per_goal.shape[0]
+        typer.echo(f"{run}: checkpoint at env step {report['step']}, "
+                   f"{report['attempts']} attempt(s) per goal")
+        typer.echo("goal".ljust(18) + "".join(f"run {k}".rjust(8) for k in range(runs)))
+        for n, goal in enumerate(report["goals"]):
+            name = ", ".join(f"{x:.3g}" for x in goal)
+            typer.echo(name.ljust(18) + "".join(f"{v:8.2f}" for v in per_goal[:, n]))
+        typer.echo("coverage".ljust(18) + "".join(f"{v:8.3f}" for v in per_goal.mean(axis=1)))
+    if trajectories is not None:
+        from pcljax.trainer import make_train
+
+        env = make_train(config).env
+        success = report["success"][run_index].reshape(-1)
+        written = plots.plot_trajectories(
+            env, np.repeat(report["goals"], report["attempts"], axis=0),
+            report["paths"][run_index], success, trajectories,
+            title=f"{run.name} run {run_index}, env step {report['step']}: "
+                  f"{int(success.sum())} of {success.size} succeeded")
+        for path in written:
+            typer.echo(str(path), err=True)
 
 
 @app.command()
@@ -100,15 +234,54 @@ def plot(
     from pcljax import io, plots
 
     for run in runs:
-        if not (run / io.METRICS_FILE).is_file():
-            fail(f"{run} has no {io.METRICS_FILE}: not a run folder")
+        try:
+            io.open_run(run)
+        except io.RunDirError as error:
+            fail(str(error))
     out = out or runs[0]
+    if out.exists() and not out.is_dir():
+        fail(f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     written = plots.plot_coverage(runs, out)
     for run in runs:
         written += plots.plot_goals(run, run)
     for path in written:
         typer.echo(str(path))
+
+
+@config_app.command("show")
+def config_show(
+    env: EnvOption = None,
+    curriculum: CurriculumOption = None,
+    steps: StepsOption = None,
+    seeds: SeedsOption = None,
+    seed: SeedOption = None,
+    num_envs: NumEnvsOption = None,
+    config: ConfigOption = None,
+    strategy: StrategyOption = None,
+    adaptive_quantiles: AdaptiveOption = None,
+    overrides: SetOption = None,
+    vary: VaryOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON instead of TOML.")] = False,
+) -> None:
+    """Print the resolved config (defaults filled in) that `pcljax train` with the same
+    options would run."""
+    from pcljax.config import to_dict, to_toml
+
+    cfg = resolve_options(config, overrides, vary, strategy, adaptive_quantiles, env=env,
+                          curriculum=curriculum, steps=steps, seeds=seeds, seed=seed,
+                          num_envs=num_envs)
+    typer.echo(json.dumps(to_dict(cfg), indent=2) if as_json else to_toml(cfg), nl=False)
+
+
+@config_app.command("list")
+def config_list() -> None:
+    """The packaged configs of the paper's experiments (for --config NAME)."""
+    from pcljax.config import CONFIG_DIR, packaged_configs
+
+    for name in packaged_configs():
+        title = (CONFIG_DIR / f"{name}.toml").read_text().splitlines()[0].lstrip("# ")
+        typer.echo(f"{name:40s} {title}")
 
 
 def main() -> None:

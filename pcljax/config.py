@@ -137,8 +137,11 @@ class TrainConfig:
     #: seed of the first run: each combination of `vary` runs seeds seed .. seed+seeds-1
     seed: int = 0
     num_envs: int = 1
-    #: env steps (per env) between coverage evaluations
+    #: env steps (per run) between coverage evaluations
     eval_every: int = 5000
+    #: env steps (per run) between checkpoints, taken at the first evaluation at or after
+    #: each multiple; the end of a run, a stop request and a divergence checkpoint too
+    checkpoint_every: int = 25_000
     #: how the SAC updates of a batch of runs execute: "vmapped" (one batched program),
     #: "sequential" (one run after another; for a single device) or "auto" (sequential
     #: on a single CPU device for large networks, where batched matmuls were slower;
@@ -285,13 +288,66 @@ def to_dict(config: Any) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
+#: the ready configs of the paper's experiments, packaged with pcljax
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+
+def packaged_configs() -> list[str]:
+    """Names of the packaged configs (`pcljax train --config NAME`)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def find_config(name: str | Path) -> Path:
+    """A config file path, or the packaged config of that name (with or without
+    `.toml`) when no such file exists."""
+    path = Path(name)
+    packaged = CONFIG_DIR / f"{path.name.removesuffix('.toml')}.toml"
+    if not path.exists() and path.parent == Path(".") and packaged.is_file():
+        return packaged
+    return path
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}"
+                               for k, v in value.items()) + "}"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return json.dumps(value)  # numbers and strings (JSON escapes are valid TOML)
+
+
+def to_toml(config: TrainConfig) -> str:
+    """The config as a TOML file that `load_file` reads back to the same config.
+    Unset optional values (None: "use the env's suggestion") are comments."""
+
+    def section(data: dict, name: str) -> list[str]:
+        lines = [f"[{name}]"] if name else []
+        tables = []
+        for key, value in data.items():
+            if value is None:
+                lines.append(f"# {key} unset: the default applies")
+            elif isinstance(value, dict) and key not in ("env_options", "vary"):
+                tables.append((key, value))
+            else:
+                lines.append(f"{key} = {_toml_value(value)}")
+        for key, value in tables:
+            lines += ["", *section(value, f"{name}.{key}" if name else key)]
+        return lines
+
+    return "\n".join(section(to_dict(config), "")) + "\n"
+
+
 def load_file(path: str | Path) -> dict:
-    """Parse a TOML or JSON config file into a dict (not yet validated)."""
-    path = Path(path)
+    """Parse a TOML or JSON config file (or a packaged config by name) into a dict
+    (not yet validated)."""
+    path = find_config(path)
     try:
         text = path.read_text()
     except OSError as error:
-        raise ConfigError(f"cannot read config file {path}: {error.strerror}") from None
+        raise ConfigError(f"cannot read config file {path}: {error.strerror} (packaged "
+                          f"configs: {', '.join(packaged_configs())})") from None
     try:
         if path.suffix == ".json":
             return json.loads(text)
@@ -396,6 +452,8 @@ def validate(config: TrainConfig) -> TrainConfig:
     require(config.seeds > 0, f"seeds must be > 0, got {config.seeds}")
     require(config.num_envs > 0, f"num_envs must be > 0, got {config.num_envs}")
     require(config.eval_every > 0, f"eval_every must be > 0, got {config.eval_every}")
+    require(config.checkpoint_every > 0,
+            f"checkpoint_every must be > 0, got {config.checkpoint_every}")
     require(config.run_updates in ("auto", "vmapped", "sequential"),
             f"run_updates must be auto, vmapped or sequential, got {config.run_updates!r}")
     require(len(sac.hidden) > 0 and all(w > 0 for w in sac.hidden),

@@ -1,27 +1,44 @@
-"""Host-side run folders: resolved config, metrics log, checkpoints.
+"""Host-side run folders: resolved config, metrics log, orbax checkpoints.
 
-A run folder is never silently overwritten: `prepare_run_dir` refuses an existing
+A run folder holds `config.json` (the resolved config), `runs.json` (seed and varied
+values of each run), `pcljax.json` (the version that wrote it), `metrics.jsonl` (one
+record per evaluation), `checkpoints/<env step>/` (orbax, the newest two kept) and
+figures. It is never silently overwritten: `prepare_run_dir` refuses an existing
 non-empty folder unless asked to replace it.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-import flax.serialization
 import jax
 import numpy as np
 
-from pcljax.config import TrainConfig, to_dict
+from pcljax.config import ConfigError, TrainConfig, from_dict, to_dict, validate
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
-CHECKPOINT_FILE = "checkpoint.msgpack"
+CHECKPOINT_DIR = "checkpoints"
 #: one entry per run: its index, seed and values of the varied hyperparameters
 RUNS_FILE = "runs.json"
+#: the package version and folder format that wrote the run
+VERSION_FILE = "pcljax.json"
+#: layout of run folders and checkpoints; a folder of another format is refused
+FOLDER_FORMAT = 2
+#: checkpoints kept: the newest and the one before it
+CHECKPOINTS_KEPT = 2
+
+
+def package_version() -> str:
+    try:
+        return version("pcljax")
+    except PackageNotFoundError:  # running from a source tree that is not installed
+        return "unknown"
 
 
 class RunDirError(ValueError):
@@ -40,14 +57,48 @@ def prepare_run_dir(path: str | Path, overwrite: bool = False) -> Path:
 
 def create_run_dir(path: Path, config: TrainConfig, overwrite: bool = False,
                    runs: list[dict] | None = None) -> None:
-    """Create the folder (emptying it if `overwrite`), write the resolved config and
-    the table of runs."""
+    """Create the folder (emptying it if `overwrite`), write the resolved config, the
+    table of runs and the version stamp."""
     if overwrite and path.is_dir():
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
-    (path / CONFIG_FILE).write_text(json.dumps(to_dict(config), indent=2) + "\n")
+    write_atomic(path / CONFIG_FILE, json.dumps(to_dict(config), indent=2) + "\n")
+    stamp = {"pcljax": package_version(), "format": FOLDER_FORMAT}
+    write_atomic(path / VERSION_FILE, json.dumps(stamp, indent=2) + "\n")
     if runs is not None:
-        (path / RUNS_FILE).write_text(json.dumps(runs, indent=2) + "\n")
+        write_atomic(path / RUNS_FILE, json.dumps(runs, indent=2) + "\n")
+    (path / METRICS_FILE).touch()
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write `text` to a temporary file, then rename it over `path`."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def open_run(path: str | Path) -> TrainConfig:
+    """The config of an existing run folder, after checking that this version of pcljax
+    wrote it; raises RunDirError naming what is wrong."""
+    path = Path(path)
+    if not path.is_dir():
+        raise RunDirError(f"{path} is not a folder")
+    if not (path / CONFIG_FILE).is_file() or not (path / METRICS_FILE).is_file():
+        raise RunDirError(f"{path} is not a run folder (no {CONFIG_FILE} or {METRICS_FILE})")
+    try:
+        stamp = json.loads((path / VERSION_FILE).read_text())
+    except (OSError, json.JSONDecodeError):
+        raise RunDirError(f"{path} has no readable {VERSION_FILE}: written by another "
+                          "version of pcljax") from None
+    ours = package_version()
+    if stamp.get("format") != FOLDER_FORMAT or stamp.get("pcljax") != ours:
+        raise RunDirError(f"{path} was written by pcljax {stamp.get('pcljax')} (folder format "
+                          f"{stamp.get('format')}); this is pcljax {ours} (format "
+                          f"{FOLDER_FORMAT})")
+    try:
+        return validate(from_dict(json.loads((path / CONFIG_FILE).read_text())))
+    except (json.JSONDecodeError, ConfigError) as error:
+        raise RunDirError(f"{path / CONFIG_FILE} is not a valid config: {error}") from None
 
 
 def read_runs(path: str | Path) -> list[dict] | None:
@@ -69,39 +120,103 @@ def to_jsonable(value: Any) -> Any:
 def append_metrics(path: Path, record: dict) -> None:
     with open(path / METRICS_FILE, "a") as f:
         f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def read_metrics(path: str | Path) -> list[dict]:
+    """The metric records of a run folder; a last line cut short by a kill is skipped."""
+    records = []
     with open(Path(path) / METRICS_FILE) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        for line in f:
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return records
 
 
+def keep_metrics_until(path: Path, step: int) -> int:
+    """Drop the records after env step `step` (a resumed run recomputes them from the
+    checkpoint of that step); return how many were dropped."""
+    records = read_metrics(path)
+    kept = [r for r in records if r["step"] <= step]
+    write_atomic(path / METRICS_FILE, "".join(json.dumps(r) + "\n" for r in kept))
+    return len(records) - len(kept)
+
+
+# ------------------------------------------------------------------ checkpoints
 def _is_key(leaf: Any) -> bool:
-    return isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
+    """A typed PRNG key (array or abstract `ShapeDtypeStruct`)."""
+    dtype = getattr(leaf, "dtype", None)
+    return dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
 
 
-def save_checkpoint(path: Path, state: Any) -> None:
-    """Write the full training state (atomically: temp file, then rename).
+def _manager(path: Path):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=CHECKPOINTS_KEPT, enable_async_checkpointing=False, create=True)
+    return ocp.CheckpointManager((path / CHECKPOINT_DIR).absolute(), options=options)
+
+
+def save_checkpoint(path: Path, state: Any, step: int) -> None:
+    """Write the full training state at env step `step` under `path/checkpoints/<step>`.
 
     Stored as the flat list of leaves (typed PRNG keys as their raw data), so any
-    pytree — brax/MJX states included — round-trips into a template of its structure.
+    pytree — brax/MJX states included — restores into a template of its structure.
+    orbax writes into a temporary folder and renames it when complete, so a kill
+    mid-write leaves the previous checkpoint as the newest valid one.
     """
+    import orbax.checkpoint as ocp
+
     leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(state)]
-    payload = {"leaves": {str(i): np.asarray(x) for i, x in enumerate(jax.device_get(leaves))}}
-    tmp = path / (CHECKPOINT_FILE + ".tmp")
-    tmp.write_bytes(flax.serialization.msgpack_serialize(payload))
-    tmp.replace(path / CHECKPOINT_FILE)
+    tree = {str(i): np.asarray(x) for i, x in enumerate(jax.device_get(leaves))}
+    with _manager(path) as manager:
+        manager.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(tree),
+            meta=ocp.args.JsonSave({"step": step, "pcljax": package_version(),
+                                    "shapes": [list(x.shape) for x in tree.values()]})),
+            force=True)
 
 
-def load_checkpoint(path: Path, template: Any) -> Any:
-    """Restore a state saved by `save_checkpoint` into the structure of `template`."""
-    payload = flax.serialization.msgpack_restore((path / CHECKPOINT_FILE).read_bytes())
+def latest_checkpoint(path: Path) -> int | None:
+    """The env step of the newest complete checkpoint, or None."""
+    if not (path / CHECKPOINT_DIR).is_dir():
+        return None
+    with _manager(path) as manager:
+        return manager.latest_step()
+
+
+def load_checkpoint(path: Path, template: Any, step: int | None = None) -> tuple[Any, int]:
+    """(state, env step) of the newest (or the given) checkpoint, restored into the
+    structure of `template`; raises RunDirError when it is missing, unreadable or of
+    another configuration."""
+    import orbax.checkpoint as ocp
+
+    step = latest_checkpoint(path) if step is None else step
+    if step is None:
+        raise RunDirError(f"{path} has no checkpoint")
     leaves, treedef = jax.tree.flatten(template)
-    restored = [payload["leaves"].get(str(i)) for i in range(len(leaves))]
-    shapes = [np.shape(jax.random.key_data(t) if _is_key(t) else t) for t in leaves]
-    if len(payload["leaves"]) != len(leaves) or any(
-            r is None or r.shape != shape for r, shape in zip(restored, shapes, strict=True)):
-        raise RunDirError(f"checkpoint in {path} does not match this configuration")
-    restored = [jax.random.wrap_key_data(r) if _is_key(t) else r
-                for t, r in zip(leaves, restored, strict=True)]
-    return jax.tree.unflatten(treedef, restored)
+    raw = [jax.eval_shape(jax.random.key_data, t) if _is_key(t) else t for t in leaves]
+    target = {str(i): jax.ShapeDtypeStruct(np.shape(t), t.dtype) for i, t in enumerate(raw)}
+    mismatch = RunDirError(f"checkpoint {step} in {path} does not match this configuration")
+    try:
+        with _manager(path) as manager:
+            meta = manager.restore(step, args=ocp.args.Composite(
+                meta=ocp.args.JsonRestore())).meta
+            if meta.get("shapes") != [list(np.shape(t)) for t in raw]:
+                raise mismatch
+            restored = manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target))).state
+    except RunDirError:
+        raise
+    except Exception as error:  # orbax/tensorstore raise many kinds on damaged files
+        raise RunDirError(f"checkpoint {step} in {path} is unreadable or corrupt "
+                          f"({type(error).__name__})") from None
+    arrays = [restored[str(i)] for i in range(len(leaves))]
+    if any(np.shape(a) != np.shape(t) for a, t in zip(arrays, raw, strict=True)):
+        raise mismatch
+    arrays = [jax.random.wrap_key_data(a) if _is_key(t) else a
+              for t, a in zip(leaves, arrays, strict=True)]
+    return jax.tree.unflatten(treedef, arrays), step

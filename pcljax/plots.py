@@ -100,8 +100,60 @@ def plot_goals(run: Path, out: Path) -> list[Path]:
     return save(fig, out / "goals")
 
 
+def draw_maze(ax, env) -> None:
+    """The walls of a point maze (any env with `layout`, `cell_to_xy` and
+    `maze_size_scaling`) as grey squares, axes equal."""
+    walls = np.argwhere(np.array([[cell == 1 for cell in row] for row in env.layout]))
+    size = env.maze_size_scaling
+    for x, y in env.cell_to_xy(walls):
+        ax.add_patch(plt.Rectangle((x - size / 2, y - size / 2), size, size,
+                                   color="0.55", linewidth=0))
+    half_w, half_h = env.cols * size / 2, env.rows * size / 2
+    ax.set_xlim(-half_w, half_w)
+    ax.set_ylim(-half_h, half_h)
+    ax.set_aspect("equal")
+
+
+def plot_trajectories(env, goals: np.ndarray, paths: np.ndarray, success: np.ndarray,
+                      stem: Path, title: str = "") -> list[Path]:
+    """Evaluation episodes: achieved goals over time. A maze draws the paths [T, N, 2]
+    over its walls, each ending at a cross (success: green) with its goal as a circle
+    of the success tolerance; 1-D goals draw the achieved goal against the step."""
+    _, goal_index = np.unique(goals, axis=0, return_inverse=True)  # attempts share a colour
+    palette = plt.get_cmap("tab20")(np.linspace(0, 1, goal_index.max() + 2)[:-1])
+    colors = palette[goal_index.reshape(-1)]
+    outcome = np.where(success > 0, "tab:green", "tab:red")
+    if goals.shape[1] == 2 and hasattr(env, "layout"):
+        fig, ax = plt.subplots(figsize=(6, 6))
+        draw_maze(ax, env)
+        for n, goal in enumerate(goals):
+            ax.plot(paths[:, n, 0], paths[:, n, 1], color=colors[n], linewidth=0.9)
+            ax.plot(*paths[0, n], "o", color="k", markersize=2)
+            ax.plot(*paths[-1, n], "x", color=outcome[n], markersize=5)
+            ax.add_patch(plt.Circle(goal, env.success_tolerance, fill=False, color=colors[n]))
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+    else:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for n, goal in enumerate(goals):
+            ax.plot(paths[:, n, 0], color=colors[n], linewidth=0.9)
+            ax.axhline(goal[0], color=colors[n], linestyle="--", linewidth=0.6)
+            ax.plot(paths.shape[0] - 1, paths[-1, n, 0], "x", color=outcome[n])
+        ax.set_xlabel("step")
+        ax.set_ylabel("achieved goal")
+    ax.set_title(title or f"evaluation episodes: {int(success.sum())} of {len(goals)} "
+                 "succeeded", fontsize=9)
+    fig.tight_layout()
+    return save(fig, stem)
+
+
+def figure_paths(stem: Path) -> list[Path]:
+    """The PNG and PDF a figure named `stem` is saved as."""
+    return [stem.with_suffix(".png"), stem.with_suffix(".pdf")]
+
+
 def save(fig, stem: Path) -> list[Path]:
-    paths = [stem.with_suffix(".png"), stem.with_suffix(".pdf")]
+    paths = figure_paths(Path(stem))
     for path in paths:
         fig.savefig(path, dpi=150)
     plt.close(fig)

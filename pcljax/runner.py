@@ -1,12 +1,22 @@
 """The host loop: compile the training program once, drive it chunk by chunk, and
-between chunks only log, show progress and checkpoint."""
+between chunks only log, show progress, check for divergence and checkpoint.
+
+`run` starts a run folder, `resume` continues one from its newest checkpoint. The
+first Ctrl-C (or SIGTERM) stops after the chunk in progress with a checkpoint of it;
+a second one stops at once, and the newest checkpoint on disk stays valid.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -27,6 +37,10 @@ from pcljax.trainer import (
 PER_RUN = ("coverage", "episodes", "train_success_rate", "train_return")
 
 
+class DivergedError(RuntimeError):
+    """A loss or a network became non-finite; the last good state was checkpointed."""
+
+
 def chosen_goals(summary: dict) -> list[list]:
     """Per run, the goals chosen at episode starts during the chunk."""
     goals = np.asarray(summary["chosen_goals"])  # [I, K, E, G]
@@ -37,81 +51,261 @@ def chosen_goals(summary: dict) -> list[list]:
 def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict:
     record = {"step": step, "env_steps_per_s": steps / seconds, "chunk_seconds": seconds}
     for name, value in summary.items():
-        if name in ("chosen_goals", "chosen_mask"):
+        if name in ("chosen_goals", "chosen_mask", "first_nonfinite"):
             continue
         record[name] = io.to_jsonable(value)
     record["chosen_goals"] = chosen_goals(summary)
     return record
 
 
+def divergence(summary: dict) -> str | None:
+    """What became non-finite first in a chunk ("sac critic_loss at env step 1200 of
+    run 0"), or None."""
+    first = None
+    for name, steps in summary["first_nonfinite"].items():
+        for run, step in enumerate(np.atleast_1d(steps)):
+            if step > 0 and (first is None or step < first[0]):
+                first = (int(step), name, run)
+    return None if first is None else f"{first[1]} at env step {first[0]} of run {first[2]}"
+
+
+@contextlib.contextmanager
+def stop_requests(console: Console) -> Iterator[threading.Event]:
+    """An event set by the first SIGINT/SIGTERM; the second SIGINT interrupts at once.
+    Outside the main thread (where signals cannot be caught) the event is never set."""
+    requested = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield requested
+        return
+
+    def handle(signum, frame):
+        if requested.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        requested.set()
+        console.print("[yellow]stopping after this chunk (a checkpoint is saved); "
+                      "Ctrl-C again to stop at once[/]")
+
+    previous = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield requested
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+class TensorBoard:
+    """Scalars of each record as TensorBoard events in `<run>/tensorboard`
+    (needs the `tensorboard` extra: tensorboardX)."""
+
+    def __init__(self, out: Path, start_step: int):
+        from tensorboardX import SummaryWriter
+
+        # purge_step drops events a killed run wrote after its checkpoint
+        self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step or None)
+
+    def log(self, record: dict) -> None:
+        for name, value in record.items():
+            if name in ("step", "chosen_goals"):
+                continue
+            values = np.asarray(value if value is not None else np.nan, dtype=float)
+            finite = values[np.isfinite(values)]
+            self.writer.add_scalar(name if values.ndim == 0 else f"{name}/mean",
+                                   finite.mean() if finite.size else np.nan, record["step"])
+        for run, value in enumerate(record["coverage"]):
+            self.writer.add_scalar(f"coverage/run{run}", np.nan if value is None else value,
+                                   record["step"])
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def tensorboard_available() -> bool:
+    try:
+        import tensorboardX  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
         console: Console | None = None, progress: bool = True,
-        trainer: Trainer | None = None) -> list[dict]:
-    """Train `config.runs` runs (seeds x variants) into folder `out`; return the metric
-    records.
+        trainer: Trainer | None = None, tensorboard: bool | None = None) -> list[dict]:
+    """Train `config.runs` runs (seeds x variants) into a new run folder `out`; return
+    the metric records. A stop request ends it early with a checkpoint (see `resume`).
 
-    `trainer`: an already built `make_train(config)`, to avoid building it twice."""
-    console = console or Console(stderr=True)
+    `trainer`: an already built `make_train(config)`, to avoid building it twice.
+    `tensorboard`: write TensorBoard events (None: when tensorboardX is installed).
+    Raises `DivergedError` when a loss or network turns non-finite."""
     out = io.prepare_run_dir(out, overwrite)
     trainer = trainer or make_train(config)
     io.create_run_dir(out, config, overwrite, run_table(config))
+    return _drive(config, Path(out), trainer, None, console, progress, tensorboard)
+
+
+def resume(out: str | Path, console: Console | None = None, progress: bool = True,
+           tensorboard: bool | None = None) -> list[dict]:
+    """Continue the run in folder `out` from its newest checkpoint to the end; return all
+    its metric records. Records written after that checkpoint (by a killed run) are
+    recomputed, so the result equals an uninterrupted run of the same seeds."""
+    out = Path(out)
+    config = io.open_run(out)
+    step = io.latest_checkpoint(out)
+    if step is None:
+        raise io.RunDirError(f"{out} has no checkpoint to resume from")
+    if step >= config.steps:
+        raise io.RunDirError(f"the run in {out} is complete ({step} of {config.steps} steps)")
+    return _drive(config, out, make_train(config), step, console, progress, tensorboard)
+
+
+def _remaining_chunks(trainer: Trainer, step: int) -> list[int]:
+    """Chunk sizes (loop iterations) after env step `step`, a chunk boundary."""
+    sizes, done = trainer.chunk_sizes(), step // trainer.config.num_envs
+    ends = np.cumsum([0, *sizes])
+    if done not in ends:
+        raise io.RunDirError(f"checkpoint step {step} is not at an evaluation boundary")
+    return sizes[int(np.searchsorted(ends, done)):]
+
+
+def _drive(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | None,
+           console: Console | None, progress: bool, tensorboard: bool | None) -> list[dict]:
+    console = console or Console(stderr=True)
     runs = config.runs
     hp = shard_runs(stack_hyperparameters(config), runs)
-    keys = shard_runs(run_keys(config), runs)
-
     start = time.perf_counter()
-    state = jax.jit(trainer.init)(keys, hp)
-    sizes = trainer.chunk_sizes()
-    compiled = {
-        n: jax.jit(trainer.chunk, static_argnums=2, donate_argnums=0)
-        .lower(state, hp, n).compile()
-        for n in sorted(set(sizes))
-    }
+    if resume_step is None:
+        state = jax.jit(trainer.init)(shard_runs(run_keys(config), runs), hp)
+        sizes, step, records = trainer.chunk_sizes(), 0, []
+    else:
+        template = jax.eval_shape(trainer.init, run_keys(config), hp)
+        state, step = io.load_checkpoint(out, template, resume_step)
+        state = shard_runs(state, runs)
+        sizes = _remaining_chunks(trainer, step)
+        dropped = io.keep_metrics_until(out, step)
+        records = io.read_metrics(out)
+        console.print(f"resuming {out} at env step {step} of {config.steps}"
+                      + (f" ({dropped} later record(s) are recomputed)" if dropped else ""))
+    # no donation: the state before a chunk is the last good one if the chunk diverges
+    compiled = {n: jax.jit(trainer.chunk, static_argnums=2).lower(state, hp, n).compile()
+                for n in sorted(set(sizes))}
     compile_seconds = time.perf_counter() - start
     replay_mb = rb.nbytes(state.runs.replay) / 2**20
     console.print(
         f"[bold]pcljax[/] {config.env} / {config.curriculum}: {runs} run(s) x "
         f"{config.steps} env steps on {len(jax.local_devices())} device(s), "
-        f"replay {replay_mb:.1f} MiB, "
-        f"compiled in {compile_seconds:.1f} s -> {out}"
-    )
-
-    records = []
+        f"replay {replay_mb:.1f} MiB, compiled in {compile_seconds:.1f} s -> {out}")
+    if tensorboard is None:
+        tensorboard = tensorboard_available()
+    board = TensorBoard(out, step) if tensorboard else None
+    saved_step = resume_step
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[rate]} steps/s  coverage {task.fields[coverage]}"),
                TimeRemainingColumn()]
-    with Progress(*columns, console=console, disable=not progress) as bar:
-        task = bar.add_task("train", total=config.steps, rate="-", coverage="-")
-        step, train_seconds = 0, 0.0
-        for n in sizes:
-            t0 = time.perf_counter()
-            state, summary = compiled[n](state, hp)
-            summary = jax.device_get(summary)
-            seconds = time.perf_counter() - t0
-            train_seconds += seconds
-            chunk_steps = n * config.num_envs
-            step += chunk_steps
-            record = metrics_record(summary, step, seconds, chunk_steps * runs)
-            records.append(record)
-            io.append_metrics(out, record)
-            coverage = " ".join(f"{c:.2f}" for c in record["coverage"])
-            bar.update(task, completed=min(step, config.steps),
-                       rate=f"{record['env_steps_per_s']:.0f}", coverage=coverage)
-            bar.console.print(
-                f"step {step:>8}  coverage [{coverage}]  train success "
-                f"{np.mean(record['train_success_rate']):.2f}  "
-                f"{record['env_steps_per_s']:.0f} env steps/s"
-            )
-    io.save_checkpoint(out, state)
+    train_seconds, start_step = 0.0, step
+    try:
+        with Progress(*columns, console=console, disable=not progress) as bar, \
+                stop_requests(console) as stop:
+            task = bar.add_task("train", total=config.steps, completed=step, rate="-",
+                                coverage="-")
+            for n in sizes:
+                t0 = time.perf_counter()
+                new_state, summary = compiled[n](state, hp)
+                summary = jax.device_get(summary)
+                seconds = time.perf_counter() - t0
+                diverged = divergence(summary)
+                if diverged is not None:
+                    if saved_step != step:
+                        io.save_checkpoint(out, state, step)
+                    raise DivergedError(
+                        f"non-finite {diverged}; stopped. The last good state (env step "
+                        f"{step}) is checkpointed in {out}")
+                state, step = new_state, step + n * config.num_envs
+                train_seconds += seconds
+                record = metrics_record(summary, step, seconds, n * config.num_envs * runs)
+                records.append(record)
+                io.append_metrics(out, record)
+                if board is not None:
+                    board.log(record)
+                coverage = " ".join(f"{c:.2f}" for c in record["coverage"])
+                bar.update(task, completed=min(step, config.steps),
+                           rate=f"{record['env_steps_per_s']:.0f}", coverage=coverage)
+                bar.console.print(
+                    f"step {step:>8}  coverage [{coverage}]  train success "
+                    f"{np.mean(record['train_success_rate']):.2f}  "
+                    f"{record['env_steps_per_s']:.0f} env steps/s")
+                every = config.checkpoint_every
+                if step // every > (saved_step or 0) // every or stop.is_set() \
+                        or step >= config.steps:
+                    io.save_checkpoint(out, state, step)
+                    saved_step = step
+                if stop.is_set():
+                    break
+    finally:
+        if board is not None:
+            board.close()
     from pcljax import plots
 
     plots.plot_coverage([out], out)
     plots.plot_goals(out, out)
-    total = step * runs
+    total = (step - start_step) * runs
+    rate = f"{total / train_seconds:.0f}" if train_seconds else "-"
+    if step < config.steps:
+        console.print(f"stopped at env step {step} of {config.steps}; continue with: "
+                      f"pcljax train --resume {out}")
+    final = [round(c, 3) for c in records[-1]["coverage"]] if records else []
     console.print(
-        f"done: {total} env steps in {train_seconds:.1f} s "
-        f"({total / train_seconds:.0f} env steps/s over {runs} run(s)), "
-        f"compile {compile_seconds:.1f} s; final coverage "
-        f"{[round(c, 3) for c in records[-1]['coverage']]}"
-    )
+        f"{'done' if step >= config.steps else 'so far'}: {total} env steps in "
+        f"{train_seconds:.1f} s ({rate} env steps/s over {runs} run(s)), compile "
+        f"{compile_seconds:.1f} s; final coverage {final}")
     return records
+
+
+def finished(config: TrainConfig, records: list[dict]) -> bool:
+    """Whether `records` reach the end of the run (False after a stop request)."""
+    return bool(records) and records[-1]["step"] >= config.steps
+
+
+def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
+                        attempts: int | None = None, seed: int = 0,
+                        record: bool = False) -> dict:
+    """Evaluate the newest checkpoint of run folder `out` with the deterministic policy
+    of every run: `goals` [N, G] (default: the env's evaluation goals), `attempts` each
+    (default: the env's). Returns {"step", "goals" [N, G], "attempts", "success"
+    [K, N, attempts]} and, with `record`, "paths" [K, T + 1, N * attempts, G]
+    (achieved goals, goal-major like `eval_goal_set`)."""
+    from pcljax.evaluate import eval_goal_set, rollout
+
+    out = Path(out)
+    config = io.open_run(out)
+    trainer = make_train(config)
+    env = trainer.env
+    if goals is not None:
+        goals = np.asarray(goals, np.float32)
+        if goals.ndim != 2 or goals.shape[1] != env.goal_size:
+            raise io.RunDirError(f"goals must have {env.goal_size} coordinate(s) each for "
+                                 f"{config.env}")
+        outside = ~np.all((goals >= env.goal_low) & (goals <= env.goal_high), axis=1)
+        if outside.any():
+            raise io.RunDirError(
+                f"goal {goals[outside][0].tolist()} is outside the goal space "
+                f"[{env.goal_low.tolist()}, {env.goal_high.tolist()}] of {config.env}")
+    if attempts is not None and attempts < 1:
+        raise io.RunDirError(f"attempts must be >= 1, got {attempts}")
+    hp = stack_hyperparameters(config)
+    template = jax.eval_shape(trainer.init, run_keys(config), hp)
+    state, step = io.load_checkpoint(out, template)
+    targets = eval_goal_set(env, goals, attempts)
+    keys = jax.random.split(jax.random.key(seed), config.runs)
+
+    def one(actor_params, key):
+        return rollout(env, trainer.sac.deterministic_action, actor_params,
+                       jnp.asarray(targets), key, record)
+
+    result = jax.device_get(jax.jit(jax.vmap(one))(state.runs.sac.actor_params, keys))
+    success, paths = result if record else (result, None)
+    count = env.eval_attempts if attempts is None else attempts
+    report = {"step": step, "goals": targets[::count], "attempts": count,
+              "success": np.asarray(success).reshape(config.runs, -1, count)}
+    if record:
+        report["paths"] = np.asarray(paths)
+    return report

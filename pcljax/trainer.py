@@ -370,16 +370,18 @@ class Trainer:
             sac_state, metrics = self._train_all_sac(runs, keys[:, 3], hp)
             return runs._replace(sac=sac_state), metrics
 
-        runs, sac_metrics = self._maybe(
-            learning & (iteration % self.train_period == 0), train, runs)
-        metrics = {"episode": episode, "sac": sac_metrics}
+        train_now = learning & (iteration % self.train_period == 0)
+        runs, sac_metrics = self._maybe(train_now, train, runs)
+        metrics = {"episode": episode, "sac": sac_metrics, "env_steps": env_steps,
+                   "ran": {"sac": train_now}}
         if self.learn_period is not None:
             def learn(runs):
                 cur, m = jax.vmap(self._learn_curriculum)(runs, keys[:, 4], hp)
                 return runs._replace(curriculum=cur), m
 
-            runs, metrics["model"] = self._maybe(
-                learning & (iteration % self.learn_period == 0), learn, runs)
+            learn_now = learning & (iteration % self.learn_period == 0)
+            runs, metrics["model"] = self._maybe(learn_now, learn, runs)
+            metrics["ran"]["model"] = learn_now
         return TrainState(runs, env_steps), metrics
 
     @staticmethod
@@ -406,7 +408,12 @@ class Trainer:
             success = jax.vmap(self.evaluate)(runs.sac.actor_params, keys[:, 1])
         else:
             success = jnp.full((keys.shape[0], 1), jnp.nan)
-        return state._replace(runs=runs), summarise(trace, success)
+        summary = summarise(trace, success)
+        for group, tree in {"sac": runs.sac, "model": runs.curriculum}.items():
+            if jax.tree.leaves(tree):
+                summary["first_nonfinite"][f"{group} state"] = jnp.where(
+                    all_finite(tree), 0, state.env_steps)
+        return state._replace(runs=runs), summary
 
     def chunk_sizes(self) -> list[int]:
         """Iterations of each chunk: full eval periods, then the remainder if any."""
@@ -427,6 +434,13 @@ class Trainer:
         return state, metrics
 
 
+def all_finite(tree: Any) -> jax.Array:
+    """Per run (leading axis), whether every float in `tree` is finite."""
+    flags = [jnp.all(jnp.isfinite(leaf.reshape(leaf.shape[0], -1)), axis=1)
+             for leaf in jax.tree.leaves(tree) if jnp.issubdtype(leaf.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(flags), axis=0)
+
+
 def summarise(trace: dict, success: jax.Array) -> dict:
     """Per-run summaries of a chunk's per-iteration trace: arrays with leading axis K."""
     episode = trace["episode"]
@@ -439,9 +453,15 @@ def summarise(trace: dict, success: jax.Array) -> dict:
         / jnp.maximum(episodes, 1),
         "train_return": jnp.sum(done * episode["return"], axis=(0, 2)) / jnp.maximum(episodes, 1),
     }
+    # the env step of each loss's first non-finite value (0: none), per run
+    summary["first_nonfinite"] = {}
+    never = jnp.iinfo(jnp.int32).max
     for group in ("sac", "model"):
         for name, values in trace.get(group, {}).items():
             summary[name] = jnp.nanmean(values, axis=0)
+            bad = trace["ran"][group][:, None] & ~jnp.isfinite(values)  # [I, K]
+            first = jnp.min(jnp.where(bad, trace["env_steps"][:, None], never), axis=0)
+            summary["first_nonfinite"][f"{group} {name}"] = jnp.where(first == never, 0, first)
     for name, values in episode["curriculum"].items():
         counted = (done > 0) & jnp.isfinite(values)
         summary[name] = jnp.sum(jnp.where(counted, values, 0.0), axis=(0, 2)) / jnp.sum(

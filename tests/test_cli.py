@@ -34,6 +34,15 @@ def refuse(runner, tmp_path, *args, match):
     (["--set", "sac.batch_size=abc"], "sac.batch_size: expected an integer"),
     (["--set", "env_options.warp_drive=1"], "bad option for environment"),
     (["--set", "sac.gamma=1.5"], "sac.gamma must be in [0, 1)"),
+    (["--set", "sac.learning_rate=-0.001"], "sac.learning_rate must be > 0"),
+    (["--set", "pcl.mdn.learning_rate=0"], "pcl.mdn.learning_rate must be > 0"),
+    (["--set", "sac.tau=-1"], "sac.tau must be in (0, 1]"),
+    (["--set", "env_options.episode_length=5"], "shorter than the success hold"),
+    (["--set", "checkpoint_every=0"], "checkpoint_every must be > 0"),
+    (["--set", "sac.hidden=64"], "sac.hidden: expected a list of integers"),
+    (["--set", "pcl.adaptive_quantiles=3"], "expected true or false"),
+    (["--set", "pcl.q_lower=0.5", "--set", "pcl.q_upper=0.5"], "must be below pcl.q_upper"),
+    (["--set", "pcl.mdn.batch_size=9999999"], "pcl.mdn.batch_size must be in"),
     (["--curriculum", "pcl", "--strategy", "greedy"], "pcl.strategy must be"),
     (["--set", "pcl.q_lower=0.9", "--set", "pcl.q_upper=0.5"], "must be below pcl.q_upper"),
     (["--set", "sac.batch_size=9999999"], "larger than replay.capacity"),
@@ -115,7 +124,7 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
     for index, (_, steps, values) in enumerate(groups):
         assert list(steps) == [400, 800]
         np.testing.assert_array_equal(values, np.array(coverage)[:, 2 * index:2 * index + 2])
-    assert (out / "checkpoint.msgpack").stat().st_size > 0
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["800"]
     assert (out / "coverage.png").stat().st_size > 0 and (out / "goals.pdf").exists()
     figures = tmp_path / "figures"
     drawn = runner.invoke(app, ["plot", str(out), str(out), "--out", str(figures)])

@@ -419,11 +419,13 @@ def test_matches_gymnasium_robotics_as_shipped(u_maze, gymnasium_u_maze):
     assert err[:200].max() < 5e-3, f"first 200 steps: {err[:200].max():.2e} m (measured 4.0e-3)"
 
 
-def test_maze_trains_end_to_end_and_checkpoints(tmp_path):
-    """The full PCL loop on the 21x21 maze, two seeds, tiny networks."""
-    from pcljax import io
+def test_maze_trains_end_to_end_and_draws_trajectories(tmp_path):
+    """The full PCL loop on the 21x21 maze, two seeds, tiny networks, through the run
+    folder: metrics, checkpoint, evaluation of the checkpoint and its paths drawn over
+    the walls."""
+    from pcljax import plots
     from pcljax.config import resolve
-    from pcljax.trainer import make_train, stack_hyperparameters
+    from pcljax.runner import evaluate_checkpoint, run
 
     config = resolve(env="point_maze/square21", curriculum="pcl", steps=600, seeds=2,
                      overrides=["eval_every=300", "sac.hidden=[16]", "pcl.mdn.hidden=[16]",
@@ -431,13 +433,19 @@ def test_maze_trains_end_to_end_and_checkpoints(tmp_path):
                                 "pcl.mdn.batch_size=32", "pcl.num_samples=64",
                                 "pcl.warmup_episodes=0", "replay.capacity=2000",
                                 "env_options.episode_length=100"])
-    trainer = make_train(config)
-    hp = stack_hyperparameters(config)
-    keys = jax.vmap(jax.random.key)(jnp.arange(2))
-    state, metrics = jax.jit(trainer.train)(keys, hp)
-    assert metrics["coverage"].shape == (2, 2)
-    assert np.all(np.isfinite(metrics["mdn_loss"])) and np.all(np.isfinite(metrics["critic_loss"]))
-    io.save_checkpoint(tmp_path, state)
-    restored = io.load_checkpoint(tmp_path, state)
-    np.testing.assert_array_equal(np.asarray(restored.runs.env_state.obs),
-                                  np.asarray(state.runs.env_state.obs))
+    records = run(config, tmp_path / "run", progress=False)
+    assert [len(r["coverage"]) for r in records] == [2, 2]
+    assert all(np.isfinite(r[name]).all() for r in records
+               for name in ("mdn_loss", "critic_loss"))
+    goals = np.array([[-8.0, 8.0], [8.0, -8.0]])
+    report = evaluate_checkpoint(tmp_path / "run", goals, attempts=3, record=True)
+    assert report["step"] == 600 and report["success"].shape == (2, 2, 3)
+    paths = report["paths"]  # [K, T + 1, N * attempts, 2]
+    assert paths.shape == (2, 101, 6, 2)
+    # every path starts at the centre cell and stays inside the maze's free interior
+    assert np.abs(paths[:, 0]).max() <= 0.25 + 1e-6
+    assert np.abs(paths).max() < 9.5
+    written = plots.plot_trajectories(envs.make("point_maze/square21"),
+                                      np.repeat(goals, 3, axis=0), paths[0],
+                                      report["success"][0].reshape(-1), tmp_path / "paths")
+    assert all(path.stat().st_size > 0 for path in written)

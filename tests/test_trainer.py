@@ -171,10 +171,9 @@ def test_checkpoint_round_trip(trained, tmp_path):
     from pcljax import io
 
     trainer, state, _ = trained
-    io.save_checkpoint(tmp_path, state)
-    template = jax.eval_shape(lambda: state)
-    template = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
-    restored = io.load_checkpoint(tmp_path, template)
+    io.save_checkpoint(tmp_path, state, 800)
+    restored, step = io.load_checkpoint(tmp_path, jax.eval_shape(lambda: state))
+    assert step == 800 and io.latest_checkpoint(tmp_path) == 800
     for got, want in zip(jax.tree.leaves(restored), jax.tree.leaves(state), strict=True):
         if jax.dtypes.issubdtype(want.dtype, jax.dtypes.prng_key):
             got, want = jax.random.key_data(got), jax.random.key_data(want)

@@ -1,0 +1,311 @@
+"""Run folders through the CLI: stop and resume, divergence, eval, plot, configs, and
+the refusal of every bad input (exit 2, one line, nothing written)."""
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pcljax import io
+from pcljax.cli import app
+from pcljax.config import packaged_configs, resolve, to_toml
+
+#: metric fields that are timings, not results
+TIMINGS = ("env_steps_per_s", "chunk_seconds")
+
+
+@pytest.fixture(scope="module")
+def runner():
+    return CliRunner()
+
+
+@pytest.fixture(scope="module")
+def sets(tiny_overrides):
+    return [a for o in tiny_overrides for a in ("--set", o)]
+
+
+@pytest.fixture(scope="module")
+def finished_run(runner, sets, tmp_path_factory):
+    """A finished 2-seed tiny run folder (read-only for the tests: copy to change it)."""
+    out = tmp_path_factory.mktemp("finished") / "run"
+    result = runner.invoke(app, ["train", "--steps", "800", "--seeds", "2", "--out", str(out),
+                                 "--no-progress", "--set", "checkpoint_every=400", *sets])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def results(out: Path) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in TIMINGS} for r in io.read_metrics(out)]
+
+
+def snapshot(folder: Path) -> dict:
+    """Every file of a folder with its size and modification time."""
+    return {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in folder.rglob("*")}
+
+
+def refused(result, match: str) -> None:
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and match in lines[0], result.stderr
+
+
+def test_ctrl_c_then_resume_equals_an_uninterrupted_run(runner, sets, tmp_path):
+    """A real SIGINT stops the run after its chunk with a checkpoint and the metrics so
+    far (exit 130); `--resume` finishes it with the metrics of a run never stopped."""
+    steps = ["--steps", "40000", "--no-progress", "--set", "checkpoint_every=2000", *sets]
+    stopped = tmp_path / "stopped"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "pcljax", "train", "--out", str(stopped), *steps],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = stopped / io.METRICS_FILE
+    deadline = time.monotonic() + 300
+    while not (metrics.exists() and metrics.read_text().count("\n") >= 1):
+        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+        time.sleep(0.01)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=300)
+    assert process.returncode == 130, stderr
+    assert "continue with: pcljax train --resume" in stderr
+    partial = io.read_metrics(stopped)
+    step = partial[-1]["step"]
+    assert 400 <= step < 40000, "the run ended before the stop request landed"
+    assert [r["step"] for r in partial] == list(range(400, step + 1, 400))
+    assert io.latest_checkpoint(stopped) == step  # the stop saved the chunk it ended
+
+    resumed = runner.invoke(app, ["train", "--resume", str(stopped), "--no-progress"])
+    assert resumed.exit_code == 0, resumed.output
+    straight = tmp_path / "straight"
+    result = runner.invoke(app, ["train", "--out", str(straight), *steps])
+    assert result.exit_code == 0, result.output
+    assert results(stopped) == results(straight)
+    refused(runner.invoke(app, ["train", "--resume", str(stopped)]), "is complete")
+
+
+def test_resume_after_a_kill_recomputes_records_past_the_checkpoint(runner, finished_run,
+                                                                    tmp_path):
+    """A killed run may have logged evaluations after its newest checkpoint, and a torn
+    last line: resume drops them and recomputes the same values."""
+    out = tmp_path / "run"
+    shutil.copytree(finished_run, out)
+    full = results(out)
+    assert sorted(int(p.name) for p in (out / io.CHECKPOINT_DIR).iterdir()) == [400, 800]
+    shutil.rmtree(out / io.CHECKPOINT_DIR / "800")  # killed before its last checkpoint
+    with open(out / io.METRICS_FILE, "a") as f:
+        f.write('{"step": 12')  # and in the middle of a line
+    resumed = runner.invoke(app, ["train", "--resume", str(out), "--no-progress"])
+    assert resumed.exit_code == 0, resumed.output
+    assert "1 later record(s) are recomputed" in resumed.stderr
+    assert results(out) == full
+    shutil.rmtree(out / io.CHECKPOINT_DIR)
+    refused(runner.invoke(app, ["train", "--resume", str(out)]), "has no checkpoint")
+
+
+def test_divergence_stops_with_the_last_good_checkpoint(runner, sets, tmp_path):
+    out = tmp_path / "run"
+    # learning starts at env step 500: the first chunk (400 steps) is sound, then the
+    # huge learning rate turns the networks non-finite
+    result = runner.invoke(app, ["train", "--steps", "1600", "--out", str(out), "--no-progress",
+                                 *sets, "--set", "sac.warmup_steps=500",
+                                 "--set", "sac.learning_rate=1e30"])
+    assert result.exit_code == 1, result.output
+    message = result.stderr.strip().splitlines()[-1]
+    assert "non-finite sac" in message and "at env step 5" in message, message
+    assert "last good state (env step 400)" in message
+    assert io.latest_checkpoint(out) == 400
+    assert [r["step"] for r in io.read_metrics(out)] == [400]
+
+
+def test_eval_reports_coverage_per_goal(runner, finished_run):
+    before = snapshot(finished_run)
+    result = runner.invoke(app, ["eval", str(finished_run), "--goals", "0.5", "--goals", "-0.25",
+                                 "--attempts", "3", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["step"] == 800 and report["attempts"] == 3
+    assert report["goals"] == [[0.5], [-0.25]]
+    per_goal = np.array(report["coverage_per_goal"])
+    assert per_goal.shape == (2, 2) and np.all((per_goal >= 0) & (per_goal <= 1))
+    np.testing.assert_allclose(report["coverage"], per_goal.mean(axis=1))
+    # the default goal set and attempts are those of training's evaluation: same coverage
+    table = runner.invoke(app, ["eval", str(finished_run), "--json"])
+    assert table.exit_code == 0, table.output
+    last = io.read_metrics(finished_run)[-1]["coverage"]
+    assert len(json.loads(table.stdout)["goals"]) == 10 and len(last) == 2
+    assert snapshot(finished_run) == before  # eval writes nothing unless asked
+
+
+def test_eval_draws_trajectories(runner, finished_run, tmp_path):
+    stem = tmp_path / "paths"
+    result = runner.invoke(app, ["eval", str(finished_run), "--trajectories", str(stem),
+                                 "--run", "1"])
+    assert result.exit_code == 0, result.output
+    assert "coverage" in result.stdout
+    assert stem.with_suffix(".png").stat().st_size > 0 and stem.with_suffix(".pdf").exists()
+    refused(runner.invoke(app, ["eval", str(finished_run), "--trajectories", str(stem)]),
+            "exists")
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--goals", "2"], "outside the goal space"),
+    (["--goals", "0.1,0.2"], "must have 1 coordinate"),
+    (["--goals", "fast"], "expected numbers"),
+    (["--attempts", "0"], "attempts must be >= 1"),
+    (["--run", "5"], "the folder has runs 0..1"),
+])
+def test_eval_refusals(runner, finished_run, args, match):
+    refused(runner.invoke(app, ["eval", str(finished_run), *args]), match)
+
+
+def damage(folder: Path, how: str) -> None:
+    if how == "corrupt":
+        for file in (folder / io.CHECKPOINT_DIR).rglob("*"):
+            if file.is_file() and file.stat().st_size > 64 and "ocdbt" in str(file):
+                file.write_bytes(b"\0" * file.stat().st_size)
+    elif how == "missing":
+        shutil.rmtree(folder / io.CHECKPOINT_DIR)
+    elif how == "version":
+        (folder / io.VERSION_FILE).write_text('{"pcljax": "0.0.1", "format": 1}')
+    elif how == "unstamped":
+        (folder / io.VERSION_FILE).unlink()
+    elif how == "other config":
+        config = json.loads((folder / io.CONFIG_FILE).read_text())
+        config["sac"]["hidden"] = [48, 48]
+        (folder / io.CONFIG_FILE).write_text(json.dumps(config))
+    elif how == "bad config":
+        (folder / io.CONFIG_FILE).write_text('{"sac": {"gamma": 7}}')
+
+
+@pytest.mark.parametrize("how, match", [
+    ("corrupt", "unreadable or corrupt"),
+    ("missing", "has no checkpoint"),
+    ("version", "written by pcljax 0.0.1"),
+    ("unstamped", "written by another version"),
+    ("other config", "does not match this configuration"),
+    ("bad config", "sac.gamma must be in [0, 1)"),
+])
+def test_damaged_folders_are_refused(runner, finished_run, tmp_path, how, match):
+    out = tmp_path / "run"
+    shutil.copytree(finished_run, out)
+    # an unfinished run: the resume would otherwise be refused for being complete
+    config = json.loads((out / io.CONFIG_FILE).read_text())
+    config["steps"] = 1200
+    (out / io.CONFIG_FILE).write_text(json.dumps(config))
+    damage(out, how)
+    before = snapshot(out)
+    commands = [["train", "--resume", str(out)], ["eval", str(out)]]
+    if how in ("version", "unstamped", "bad config"):
+        commands.append(["plot", str(out)])
+    for command in commands:
+        refused(runner.invoke(app, command), match)
+    assert snapshot(out) == before
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--steps", "5"], "drop --steps"),
+    (["--set", "sac.tau=0.1"], "drop --set"),
+    (["--overwrite"], "drop --overwrite"),
+])
+def test_resume_takes_no_config_options(runner, finished_run, args, match):
+    refused(runner.invoke(app, ["train", "--resume", str(finished_run), *args]), match)
+
+
+def test_not_a_run_folder(runner, tmp_path):
+    for command in (["eval", str(tmp_path)], ["train", "--resume", str(tmp_path)],
+                    ["plot", str(tmp_path)], ["eval", str(tmp_path / "absent")]):
+        result = runner.invoke(app, command)
+        assert result.exit_code == 2 and "pcljax: error:" in result.stderr, command
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_plot_overlays_runs(runner, finished_run, tmp_path):
+    result = runner.invoke(app, ["plot", str(finished_run), str(finished_run),
+                                 "--out", str(tmp_path / "figures")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "figures" / "coverage.png").stat().st_size > 0
+
+
+def scalar_events(folder: Path) -> dict[str, list[int]]:
+    """tag -> steps of the scalar events in a TensorBoard folder (TFRecord framing:
+    length u64, its crc u32, the Event proto, its crc u32)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    steps: dict[str, list[int]] = {}
+    for file in sorted(folder.glob("events.out.tfevents.*")):
+        data = file.read_bytes()
+        at = 0
+        while at < len(data):
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            event = event_pb2.Event.FromString(data[at + 12:at + 12 + length])
+            at += 16 + length
+            for value in event.summary.value:
+                steps.setdefault(value.tag, []).append(event.step)
+    return steps
+
+
+def test_tensorboard_events_beside_the_metrics(finished_run):
+    steps = scalar_events(finished_run / "tensorboard")
+    assert steps["coverage/mean"] == [400, 800]
+    assert {"coverage/run0", "coverage/run1", "critic_loss/mean"} <= set(steps)
+
+
+@pytest.mark.parametrize("name", packaged_configs())
+def test_packaged_configs_resolve_and_print_back(runner, name, tmp_path):
+    config = resolve(name)
+    assert config.steps == 150_000 and config.seeds == 3
+    shown = runner.invoke(app, ["config", "show", "--config", name])
+    assert shown.exit_code == 0, shown.output
+    file = tmp_path / "shown.toml"
+    file.write_text(shown.stdout)
+    assert resolve(file) == config
+
+
+def test_config_show_applies_options_and_refuses_bad_ones(runner):
+    shown = runner.invoke(app, ["config", "show", "--curriculum", "pcl", "--json",
+                                "--set", "sac.tau=0.02", "--vary", "pcl.q_lower=0.1,0.3"])
+    assert shown.exit_code == 0, shown.output
+    data = json.loads(shown.stdout)
+    assert data["sac"]["tau"] == 0.02 and data["vary"] == {"pcl.q_lower": [0.1, 0.3]}
+    assert data["pcl"]["mdn"]["num_mixtures"] == 8  # defaults filled in
+    refused(runner.invoke(app, ["config", "show", "--set", "sac.nope=1"]),
+            "unknown config key 'sac.nope'")
+    refused(runner.invoke(app, ["config", "show", "--config", "no-such-experiment"]),
+            "packaged configs: bidirectional-pcl")
+
+
+def test_to_toml_round_trips_every_field_type(tmp_path):
+    config = resolve(overrides=["env_options.success_tolerance=0.02", "sac.target_entropy=-3",
+                                "vary.sac.tau=[0.01, 0.02]", 'pcl.strategy="weighted"'])
+    file = tmp_path / "c.toml"
+    file.write_text(to_toml(config))
+    assert resolve(file) == config
+
+
+def test_stop_request_outside_the_main_thread_is_ignored():
+    """Signals reach only the main thread; elsewhere the stop event is never set and no
+    handler is installed."""
+    import threading
+
+    from rich.console import Console
+
+    from pcljax.runner import stop_requests
+
+    before = signal.getsignal(signal.SIGINT)
+    seen = []
+
+    def worker():
+        with stop_requests(Console()) as stop:
+            seen.append((stop.is_set(), signal.getsignal(signal.SIGINT)))
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    thread.join()
+    assert seen == [(False, before)]
