@@ -10,6 +10,7 @@ non-empty folder unless asked to replace it.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from importlib.metadata import PackageNotFoundError, version
@@ -171,12 +172,14 @@ def save_checkpoint(path: Path, state: Any, step: int) -> None:
     import orbax.checkpoint as ocp
 
     leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(state)]
-    tree = {str(i): np.asarray(x) for i, x in enumerate(jax.device_get(leaves))}
+    leaves = [np.asarray(x) for x in jax.device_get(leaves)]
+    # orbax stores no zero-size arrays (MJX data has some); their shapes are in the meta
+    tree = {str(i): x for i, x in enumerate(leaves) if x.size}
     with _manager(path) as manager:
         manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(tree),
             meta=ocp.args.JsonSave({"step": step, "pcljax": package_version(),
-                                    "shapes": [list(x.shape) for x in tree.values()]})),
+                                    "shapes": [list(x.shape) for x in leaves]})),
             force=True)
 
 
@@ -199,7 +202,8 @@ def load_checkpoint(path: Path, template: Any, step: int | None = None) -> tuple
         raise RunDirError(f"{path} has no checkpoint")
     leaves, treedef = jax.tree.flatten(template)
     raw = [jax.eval_shape(jax.random.key_data, t) if _is_key(t) else t for t in leaves]
-    target = {str(i): jax.ShapeDtypeStruct(np.shape(t), t.dtype) for i, t in enumerate(raw)}
+    target = {str(i): jax.ShapeDtypeStruct(np.shape(t), t.dtype) for i, t in enumerate(raw)
+              if math.prod(np.shape(t))}
     mismatch = RunDirError(f"checkpoint {step} in {path} does not match this configuration")
     try:
         with _manager(path) as manager:
@@ -214,7 +218,8 @@ def load_checkpoint(path: Path, template: Any, step: int | None = None) -> tuple
     except Exception as error:  # orbax/tensorstore raise many kinds on damaged files
         raise RunDirError(f"checkpoint {step} in {path} is unreadable or corrupt "
                           f"({type(error).__name__})") from None
-    arrays = [restored[str(i)] for i in range(len(leaves))]
+    arrays = [restored[str(i)] if str(i) in target else np.zeros(np.shape(t), t.dtype)
+              for i, t in enumerate(raw)]
     if any(np.shape(a) != np.shape(t) for a, t in zip(arrays, raw, strict=True)):
         raise mismatch
     arrays = [jax.random.wrap_key_data(a) if _is_key(t) else a

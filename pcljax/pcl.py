@@ -152,6 +152,14 @@ class PCLCurriculum(Curriculum):
             return mdn_lib.log_box_probability(mixture, goals, self.half_width)
         return mdn_lib.log_density(mixture, goals)
 
+    def success_probability(self, state: PCLState, s0: jax.Array, goals: jax.Array,
+                            policy: Policy) -> jax.Array:
+        """The model's p_i = P(G_i in C | s0, pi(s0, G_i)) for goals [M, G] from one start
+        observation s0 (the score a proposal filters and weights; the density under
+        `score = "density"`): what the curriculum believes the agent reaches."""
+        obs = jnp.broadcast_to(s0, (goals.shape[0],) + s0.shape)
+        return jnp.exp(self.score(state.mdn, s0, goals, policy(obs, goals)))
+
     def candidates(self, state: PCLState, key: jax.Array, s0: jax.Array,
                    policy: Policy) -> jax.Array:
         """M candidate goals from D: the env's uniform goal space, or the MDN."""
