@@ -16,12 +16,18 @@ The goal lives in `state.info["goal"]`, never inside `state.obs`: an agent sees
 from __future__ import annotations
 
 import abc
+import contextlib
+import io
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, State
+
+# brax imports MJX, which prints a notice to stdout when its optional warp backend is
+# missing; keep stdout clean for machine-readable output (`pcljax eval --json`)
+with contextlib.redirect_stdout(io.StringIO()):
+    from brax.envs.base import Env, State
 
 __all__ = ["GoalEnv", "State"]
 

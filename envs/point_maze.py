@@ -46,18 +46,11 @@ goal are kept apart: `reset` draws the start and then a goal away from its cell,
 
 from __future__ import annotations
 
-import contextlib
-import io
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-
-# MJX prints a notice to stdout when the optional warp backend is missing; keep stdout
-# clean for the CLI's machine-readable output
-with contextlib.redirect_stdout(io.StringIO()):
-    from mujoco import mjx
+from mujoco import mjx
 
 from envs.base import GoalEnv, State
 from envs.maze_layouts import LAYOUTS, Cells, Layout, parse_layout

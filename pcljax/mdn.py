@@ -13,7 +13,7 @@ differences. For a diagonal mixture the paper's prefactors cancel and
 
 which is what `log_box_probability` returns the log of.
 
-Loss (eq. 5, DESIGN.md decision 3):
+Loss (eq. 6, DESIGN.md decision 3):
     lambda1 * mean NLL + lambda2 * ||Theta||^2 + lambda3 * KL(q || p_Theta)
 - ||Theta||^2 is taken as the *mean* square of the kernel weights. The paper writes
   the plain sum, but with its lambda2 range (0.1-0.5) the sum over networks of ~1000

@@ -7,7 +7,7 @@ quantile(p, Q_lower) <= p_i <= quantile(p, Q_upper) as a mask over the fixed-siz
 candidate array, and pick one goal with the selection strategy:
 
 - uniform: uniformly among the band;
-- weighted: proportional to p_i (eq. 6), uniform fallback when sum p < 1e-12;
+- weighted: proportional to p_i (eq. 7), uniform fallback when sum p < 1e-12;
 - multiweighted: S = b1 p(1-p) + b2 |p - p_old| + b3 min_j ||g - g_j||, normalised as
   weighted. p_old scores the candidate under the MDN of the previous goal choice; g_j
   are the last `recent_goals` chosen goals (ring buffer).
@@ -34,7 +34,7 @@ from pcljax.curriculum import Curriculum, Policy
 
 #: the minimum gap kept between Q_lower and Q_upper
 QUANTILE_GAP = 0.01
-#: below this total weight, weighted selection falls back to uniform (eq. 6)
+#: below this total weight, weighted selection falls back to uniform (eq. 7)
 WEIGHT_FLOOR = 1e-12
 
 
@@ -61,7 +61,7 @@ def band_mask(scores: jax.Array, q_lower: jax.Array, q_upper: jax.Array) -> jax.
 
 def selection_logits(weights: jax.Array, mask: jax.Array) -> jax.Array:
     """Categorical logits proportional to `weights` over the masked set; uniform over
-    the set when the masked weights sum below 1e-12 (eq. 6's fallback)."""
+    the set when the masked weights sum below 1e-12 (eq. 7's fallback)."""
     weights = jnp.where(mask, jnp.maximum(weights, 0.0), 0.0)
     degenerate = jnp.sum(weights) < WEIGHT_FLOOR
     chosen = jnp.where(degenerate, mask.astype(jnp.float32), weights)

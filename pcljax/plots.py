@@ -32,7 +32,7 @@ def run_label(run: Path) -> str:
     if label == "pcl":
         adaptive = ", adaptive" if c["pcl"]["adaptive_quantiles"] else ""
         label += f" ({c['pcl']['strategy']}{adaptive})"
-    return f"{run.name}: {label}"
+    return label if run.name == label else f"{run.name}: {label}"
 
 
 def coverage_groups(run: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:

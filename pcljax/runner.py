@@ -104,16 +104,16 @@ class TensorBoard:
         self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step or None)
 
     def log(self, record: dict) -> None:
+        scalars = {f"coverage/run{run}": value for run, value in enumerate(record["coverage"])}
         for name, value in record.items():
-            if name in ("step", "chosen_goals"):
-                continue
-            values = np.asarray(value if value is not None else np.nan, dtype=float)
-            finite = values[np.isfinite(values)]
-            self.writer.add_scalar(name if values.ndim == 0 else f"{name}/mean",
-                                   finite.mean() if finite.size else np.nan, record["step"])
-        for run, value in enumerate(record["coverage"]):
-            self.writer.add_scalar(f"coverage/run{run}", np.nan if value is None else value,
-                                   record["step"])
+            if name not in ("step", "chosen_goals"):
+                values = np.asarray(value if value is not None else np.nan, dtype=float)
+                finite = values[np.isfinite(values)]
+                key = name if values.ndim == 0 else f"{name}/mean"
+                scalars[key] = finite.mean() if finite.size else None
+        for tag, value in scalars.items():
+            if value is not None:  # metrics not defined in this chunk are left out
+                self.writer.add_scalar(tag, value, record["step"])
         self.writer.flush()
 
     def close(self) -> None:
@@ -152,7 +152,8 @@ def resume(out: str | Path, console: Console | None = None, progress: bool = Tru
     config = io.open_run(out)
     step = io.latest_checkpoint(out)
     if step is None:
-        raise io.RunDirError(f"{out} has no checkpoint to resume from")
+        raise io.RunDirError(f"{out} has no checkpoint to resume from (it stopped before "
+                             "its first; start it again with --out and --overwrite)")
     if step >= config.steps:
         raise io.RunDirError(f"the run in {out} is complete ({step} of {config.steps} steps)")
     return _drive(config, out, make_train(config), step, console, progress, tensorboard)
