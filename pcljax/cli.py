@@ -122,7 +122,7 @@ def train(
             env=env, curriculum=curriculum, steps=steps, seeds=seeds, seed=seed,
             num_envs=num_envs, out=out, config=config, strategy=strategy,
             adaptive_quantiles=adaptive_quantiles, set=overrides, vary=vary).items()
-            if value] + (["overwrite"] if overwrite else [])
+            if value is not None and value != []] + (["overwrite"] if overwrite else [])
         if given:
             fail(f"--resume continues the run with its own config; drop --{given[0]}")
         try:
@@ -132,6 +132,8 @@ def train(
             fail(str(error))
         except runner.DivergedError as error:
             fail(str(error), code=1)
+        except KeyboardInterrupt:
+            fail(f"interrupted; the newest checkpoint in {resume} stays valid", code=130)
     else:
         cfg = resolve_options(config, overrides, vary, strategy, adaptive_quantiles,
                               env=env, curriculum=curriculum, steps=steps, seeds=seeds,
@@ -150,6 +152,8 @@ def train(
                                  trainer=trainer, tensorboard=tensorboard)
         except runner.DivergedError as error:
             fail(str(error), code=1)
+        except KeyboardInterrupt:
+            fail(f"interrupted; the newest checkpoint in {out} stays valid", code=130)
     if not runner.finished(cfg, records):
         raise typer.Exit(130)
 
@@ -183,6 +187,8 @@ def evaluate(
     from pcljax import io, plots, runner
 
     if trajectories is not None:
+        if not trajectories.parent.is_dir():
+            fail(f"--trajectories {trajectories}: folder {trajectories.parent} does not exist")
         for path in plots.figure_paths(trajectories):
             if path.exists():
                 fail(f"{path} exists: choose another --trajectories stem")
@@ -238,13 +244,17 @@ def plot(
             io.open_run(run)
         except io.RunDirError as error:
             fail(str(error))
-    out = out or runs[0]
-    if out.exists() and not out.is_dir():
+        if not io.read_metrics(run):
+            fail(f"{run} has no evaluations yet: nothing to draw")
+    if out is not None and out.exists() and not out.is_dir():
         fail(f"--out {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    written = plots.plot_coverage(runs, out)
-    for run in runs:
-        written += plots.plot_goals(run, run)
+    folder = out or runs[0]
+    folder.mkdir(parents=True, exist_ok=True)
+    written = plots.plot_coverage(runs, folder)
+    for index, run in enumerate(runs):
+        # with --out, every run's goal figure goes there, named after the run
+        stem = run / "goals" if out is None else out / f"{index}-{run.name}-goals"
+        written += plots.plot_goals(run, stem)
     for path in written:
         typer.echo(str(path))
 
@@ -271,6 +281,14 @@ def config_show(
     cfg = resolve_options(config, overrides, vary, strategy, adaptive_quantiles, env=env,
                           curriculum=curriculum, steps=steps, seeds=seeds, seed=seed,
                           num_envs=num_envs)
+    from pcljax import io
+    from pcljax.config import ConfigError
+    from pcljax.trainer import make_train
+
+    try:
+        make_train(cfg)  # what only the env and the program can check (as `train` does)
+    except (ConfigError, io.RunDirError, ValueError) as error:
+        fail(str(error))
     typer.echo(json.dumps(to_dict(cfg), indent=2) if as_json else to_toml(cfg), nl=False)
 
 

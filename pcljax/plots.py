@@ -79,8 +79,9 @@ def chosen_goals(run: Path) -> np.ndarray:
     return np.asarray(goals, dtype=float)
 
 
-def plot_goals(run: Path, out: Path) -> list[Path]:
-    """Histogram (1-D goals) or 2-D map (maze goals) of the chosen goals."""
+def plot_goals(run: Path, stem: Path) -> list[Path]:
+    """Histogram (1-D goals) or 2-D map (maze goals) of the chosen goals, saved as
+    `stem`.png/.pdf (`pcljax train` uses RUN/goals)."""
     goals = chosen_goals(run)
     fig, ax = plt.subplots(figsize=(5, 4))
     if goals.size == 0:
@@ -97,7 +98,7 @@ def plot_goals(run: Path, out: Path) -> list[Path]:
         ax.set_ylabel("y")
     ax.set_title(f"chosen goals: {run_label(run)}", fontsize=9)
     fig.tight_layout()
-    return save(fig, out / "goals")
+    return save(fig, stem)
 
 
 def draw_maze(ax, env) -> None:

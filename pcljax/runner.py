@@ -33,9 +33,6 @@ from pcljax.trainer import (
     stack_hyperparameters,
 )
 
-#: summaries logged per evaluation as one value per run
-PER_RUN = ("coverage", "episodes", "train_success_rate", "train_return")
-
 
 class DivergedError(RuntimeError):
     """A loss or a network became non-finite; the last good state was checkpointed."""
@@ -101,7 +98,8 @@ class TensorBoard:
         from tensorboardX import SummaryWriter
 
         # purge_step drops events a killed run wrote after its checkpoint
-        self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step or None)
+        self.writer = SummaryWriter(str(out / "tensorboard"),
+                                    purge_step=start_step + 1 if start_step else None)
 
     def log(self, record: dict) -> None:
         scalars = {f"coverage/run{run}": value for run, value in enumerate(record["coverage"])}
@@ -171,21 +169,29 @@ def _remaining_chunks(trainer: Trainer, step: int) -> list[int]:
 def _drive(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | None,
            console: Console | None, progress: bool, tensorboard: bool | None) -> list[dict]:
     console = console or Console(stderr=True)
+    with stop_requests(console) as stop:
+        return _train_chunks(config, out, trainer, resume_step, console, progress,
+                             tensorboard, stop)
+
+
+def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | None,
+                  console: Console, progress: bool, tensorboard: bool | None,
+                  stop: threading.Event) -> list[dict]:
     runs = config.runs
     hp = shard_runs(stack_hyperparameters(config), runs)
     start = time.perf_counter()
     if resume_step is None:
         state = jax.jit(trainer.init)(shard_runs(run_keys(config), runs), hp)
-        sizes, step, records = trainer.chunk_sizes(), 0, []
+        sizes, step, records, stale = trainer.chunk_sizes(), 0, [], 0
     else:
         template = jax.eval_shape(trainer.init, run_keys(config), hp)
         state, step = io.load_checkpoint(out, template, resume_step)
         state = shard_runs(state, runs)
         sizes = _remaining_chunks(trainer, step)
-        dropped = io.keep_metrics_until(out, step)
-        records = io.read_metrics(out)
+        records = [r for r in io.read_metrics(out) if r["step"] <= step]
+        stale = len(io.read_metrics(out)) - len(records)
         console.print(f"resuming {out} at env step {step} of {config.steps}"
-                      + (f" ({dropped} later record(s) are recomputed)" if dropped else ""))
+                      + (f" ({stale} later record(s) are recomputed)" if stale else ""))
     # no donation: the state before a chunk is the last good one if the chunk diverges
     compiled = {n: jax.jit(trainer.chunk, static_argnums=2).lower(state, hp, n).compile()
                 for n in sorted(set(sizes))}
@@ -204,11 +210,12 @@ def _drive(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | 
                TimeRemainingColumn()]
     train_seconds, start_step = 0.0, step
     try:
-        with Progress(*columns, console=console, disable=not progress) as bar, \
-                stop_requests(console) as stop:
+        with Progress(*columns, console=console, disable=not progress) as bar:
             task = bar.add_task("train", total=config.steps, completed=step, rate="-",
                                 coverage="-")
             for n in sizes:
+                if stop.is_set():  # requested during the compile or the last chunk
+                    break
                 t0 = time.perf_counter()
                 new_state, summary = compiled[n](state, hp)
                 summary = jax.device_get(summary)
@@ -224,6 +231,9 @@ def _drive(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | 
                 train_seconds += seconds
                 record = metrics_record(summary, step, seconds, n * config.num_envs * runs)
                 records.append(record)
+                if stale:  # a resumed run replaces the records past its checkpoint now
+                    io.keep_metrics_until(out, step - n * config.num_envs)
+                    stale = 0
                 io.append_metrics(out, record)
                 if board is not None:
                     board.log(record)
@@ -239,15 +249,16 @@ def _drive(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | 
                         or step >= config.steps:
                     io.save_checkpoint(out, state, step)
                     saved_step = step
-                if stop.is_set():
-                    break
+        if saved_step != step:  # stopped before the first chunk of a new run
+            io.save_checkpoint(out, state, step)
     finally:
         if board is not None:
             board.close()
     from pcljax import plots
 
-    plots.plot_coverage([out], out)
-    plots.plot_goals(out, out)
+    if records:
+        plots.plot_coverage([out], out)
+        plots.plot_goals(out, out / "goals")
     total = (step - start_step) * runs
     rate = f"{total / train_seconds:.0f}" if train_seconds else "-"
     if step < config.steps:

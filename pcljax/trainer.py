@@ -409,7 +409,9 @@ class Trainer:
         else:
             success = jnp.full((keys.shape[0], 1), jnp.nan)
         summary = summarise(trace, success)
-        for group, tree in {"sac": runs.sac, "model": runs.curriculum}.items():
+        checked = {"sac": runs.sac, "model": runs.curriculum,
+                   "env": (runs.env_state.obs, runs.env_state.reward), "replay": runs.replay}
+        for group, tree in checked.items():
             if jax.tree.leaves(tree):
                 summary["first_nonfinite"][f"{group} state"] = jnp.where(
                     all_finite(tree), 0, state.env_steps)

@@ -1,7 +1,6 @@
 """The notebooks run top to bottom (shortened by PCLJAX_NOTEBOOK_STEPS); a cell that
 raises fails the test. Stored notebooks carry no outputs."""
 
-import os
 from pathlib import Path
 
 import nbformat
@@ -23,9 +22,9 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
     monkeypatch.setenv("PCLJAX_NOTEBOOK_STEPS", "6000")
     monkeypatch.setenv("TMPDIR", str(tmp_path))
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    # raises CellExecutionError, naming the cell, if any cell raises
     NotebookClient(notebook, timeout=900, kernel_name="python3",
                    resources={"metadata": {"path": str(tmp_path)}}).execute()
-    errors = [o for cell in notebook.cells for o in cell.get("outputs", [])
-              if o.get("output_type") == "error"]
-    assert not errors
-    assert os.listdir(tmp_path)  # the run folders went to the temporary folder
+    figures = [o for cell in notebook.cells for o in cell.get("outputs", [])
+               if "image/png" in o.get("data", {})]
+    assert len(figures) >= 3

@@ -133,12 +133,35 @@ def test_eval_reports_coverage_per_goal(runner, finished_run):
     per_goal = np.array(report["coverage_per_goal"])
     assert per_goal.shape == (2, 2) and np.all((per_goal >= 0) & (per_goal <= 1))
     np.testing.assert_allclose(report["coverage"], per_goal.mean(axis=1))
-    # the default goal set and attempts are those of training's evaluation: same coverage
+    # by default the env's evaluation goals, 4 attempts each (as in training)
     table = runner.invoke(app, ["eval", str(finished_run), "--json"])
     assert table.exit_code == 0, table.output
-    last = io.read_metrics(finished_run)[-1]["coverage"]
-    assert len(json.loads(table.stdout)["goals"]) == 10 and len(last) == 2
+    default = json.loads(table.stdout)
+    assert len(default["goals"]) == 10 and default["attempts"] == 4
+    assert len(default["coverage"]) == 2
     assert snapshot(finished_run) == before  # eval writes nothing unless asked
+
+
+def test_resume_of_pcl_equals_the_uninterrupted_run(runner, sets, tmp_path):
+    """The PCL state (MDN and its optimiser, previous MDN, recent goals, outcome ring,
+    adaptive quantiles) survives a checkpoint: resuming from step 800 recomputes
+    exactly what the run had logged after it, and TensorBoard keeps step 800's point."""
+    out = tmp_path / "run"
+    pcl = ["--curriculum", "pcl", "--strategy", "multiweighted", "--adaptive-quantiles",
+           "--set", "pcl.mdn.hidden=[16]", "--set", "pcl.num_samples=64",
+           "--set", "pcl.warmup_episodes=2", "--set", "pcl.mdn.batch_size=32"]
+    result = runner.invoke(app, ["train", "--steps", "1200", "--out", str(out), "--no-progress",
+                                 "--set", "checkpoint_every=800", *sets, *pcl])
+    assert result.exit_code == 0, result.output
+    full = results(out)
+    assert np.isfinite(full[-1]["mdn_loss"]).all() and full[-1]["q_lower"] is not None
+    shutil.rmtree(out / io.CHECKPOINT_DIR / "1200")  # as if killed before the last one
+    assert io.latest_checkpoint(out) == 800
+    resumed = runner.invoke(app, ["train", "--resume", str(out), "--no-progress"])
+    assert resumed.exit_code == 0, resumed.output
+    assert results(out) == full
+    events = scalar_events(out / "tensorboard")
+    assert sorted(set(events["coverage/mean"])) == [400, 800, 1200]
 
 
 def test_eval_draws_trajectories(runner, finished_run, tmp_path):
@@ -150,6 +173,8 @@ def test_eval_draws_trajectories(runner, finished_run, tmp_path):
     assert stem.with_suffix(".png").stat().st_size > 0 and stem.with_suffix(".pdf").exists()
     refused(runner.invoke(app, ["eval", str(finished_run), "--trajectories", str(stem)]),
             "exists")
+    refused(runner.invoke(app, ["eval", str(finished_run), "--trajectories",
+                                str(tmp_path / "absent" / "paths")]), "does not exist")
 
 
 @pytest.mark.parametrize("args, match", [
@@ -211,6 +236,8 @@ def test_damaged_folders_are_refused(runner, finished_run, tmp_path, how, match)
     (["--steps", "5"], "drop --steps"),
     (["--set", "sac.tau=0.1"], "drop --set"),
     (["--overwrite"], "drop --overwrite"),
+    (["--seed", "0"], "drop --seed"),
+    (["--static-quantiles"], "drop --adaptive_quantiles"),
 ])
 def test_resume_takes_no_config_options(runner, finished_run, args, match):
     refused(runner.invoke(app, ["train", "--resume", str(finished_run), *args]), match)
@@ -225,10 +252,18 @@ def test_not_a_run_folder(runner, tmp_path):
 
 
 def test_plot_overlays_runs(runner, finished_run, tmp_path):
+    before = snapshot(finished_run)
     result = runner.invoke(app, ["plot", str(finished_run), str(finished_run),
                                  "--out", str(tmp_path / "figures")])
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "figures" / "coverage.png").stat().st_size > 0
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == [
+        "0-run-goals.pdf", "0-run-goals.png", "1-run-goals.pdf", "1-run-goals.png",
+        "coverage.pdf", "coverage.png"]
+    assert snapshot(finished_run) == before  # with --out, the run folders are left alone
+    empty = tmp_path / "empty"
+    shutil.copytree(finished_run, empty)
+    (empty / io.METRICS_FILE).write_text("")
+    refused(runner.invoke(app, ["plot", str(empty)]), "has no evaluations yet")
 
 
 def scalar_events(folder: Path) -> dict[str, list[int]]:
@@ -279,6 +314,9 @@ def test_config_show_applies_options_and_refuses_bad_ones(runner):
             "unknown config key 'sac.nope'")
     refused(runner.invoke(app, ["config", "show", "--config", "no-such-experiment"]),
             "packaged configs: bidirectional-pcl")
+    refused(runner.invoke(app, ["config", "show", "--env", "moon_lander"]),
+            "unknown environment 'moon_lander'")
+    refused(runner.invoke(app, ["config", "show", "--num-envs", "3"]), "must be a multiple")
 
 
 def test_to_toml_round_trips_every_field_type(tmp_path):
