@@ -1,4 +1,7 @@
-"""The paper's figures from run folders: coverage over training and chosen goals."""
+"""The paper's figures from run folders: coverage over training and chosen goals.
+
+Figures are drawn on `matplotlib.figure.Figure` objects (no pyplot state, any backend)
+and saved as PNG and PDF; `draw_maze` also draws onto a caller's axes."""
 
 from __future__ import annotations
 
@@ -7,12 +10,11 @@ import json
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from pcljax import io  # noqa: E402
+from pcljax import io
 
 
 def coverage_curves(run: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -54,9 +56,10 @@ def coverage_groups(run: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
 def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Path]:
     """Coverage vs env steps: each run's (or variant's) mean with its min-max band over
     seeds, and each seed's own curve."""
-    fig, ax = plt.subplots(figsize=(6.4, 4))
+    fig = Figure(figsize=(6.4, 4))
+    ax = fig.subplots()
     groups = [group for run in runs for group in coverage_groups(run)]
-    colors = itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])
+    colors = itertools.cycle(matplotlib.rcParams["axes.prop_cycle"].by_key()["color"])
     for color, (label, steps, coverage) in zip(colors, groups, strict=False):
         ax.plot(steps, coverage.mean(axis=1), color=color, label=label)
         ax.fill_between(steps, coverage.min(axis=1), coverage.max(axis=1), color=color,
@@ -83,7 +86,8 @@ def plot_goals(run: Path, stem: Path) -> list[Path]:
     """Histogram (1-D goals) or 2-D map (maze goals) of the chosen goals, saved as
     `stem`.png/.pdf (`pcljax train` uses RUN/goals)."""
     goals = chosen_goals(run)
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig = Figure(figsize=(5, 4))
+    ax = fig.subplots()
     if goals.size == 0:
         ax.text(0.5, 0.5, "no goals recorded", ha="center")
     elif goals.shape[1] == 1:
@@ -107,7 +111,7 @@ def draw_maze(ax, env) -> None:
     walls = np.argwhere(np.array([[cell == 1 for cell in row] for row in env.layout]))
     size = env.maze_size_scaling
     for x, y in env.cell_to_xy(walls):
-        ax.add_patch(plt.Rectangle((x - size / 2, y - size / 2), size, size,
+        ax.add_patch(Rectangle((x - size / 2, y - size / 2), size, size,
                                    color="0.55", linewidth=0))
     half_w, half_h = env.cols * size / 2, env.rows * size / 2
     ax.set_xlim(-half_w, half_w)
@@ -121,21 +125,23 @@ def plot_trajectories(env, goals: np.ndarray, paths: np.ndarray, success: np.nda
     over its walls, each ending at a cross (success: green) with its goal as a circle
     of the success tolerance; 1-D goals draw the achieved goal against the step."""
     _, goal_index = np.unique(goals, axis=0, return_inverse=True)  # attempts share a colour
-    palette = plt.get_cmap("tab20")(np.linspace(0, 1, goal_index.max() + 2)[:-1])
+    palette = matplotlib.colormaps["tab20"](np.linspace(0, 1, goal_index.max() + 2)[:-1])
     colors = palette[goal_index.reshape(-1)]
     outcome = np.where(success > 0, "tab:green", "tab:red")
     if goals.shape[1] == 2 and hasattr(env, "layout"):
-        fig, ax = plt.subplots(figsize=(6, 6))
+        fig = Figure(figsize=(6, 6))
+        ax = fig.subplots()
         draw_maze(ax, env)
         for n, goal in enumerate(goals):
             ax.plot(paths[:, n, 0], paths[:, n, 1], color=colors[n], linewidth=0.9)
             ax.plot(*paths[0, n], "o", color="k", markersize=2)
             ax.plot(*paths[-1, n], "x", color=outcome[n], markersize=5)
-            ax.add_patch(plt.Circle(goal, env.success_tolerance, fill=False, color=colors[n]))
+            ax.add_patch(Circle(goal, env.success_tolerance, fill=False, color=colors[n]))
         ax.set_xlabel("x")
         ax.set_ylabel("y")
     else:
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig = Figure(figsize=(7, 4))
+        ax = fig.subplots()
         for n, goal in enumerate(goals):
             ax.plot(paths[:, n, 0], color=colors[n], linewidth=0.9)
             ax.axhline(goal[0], color=colors[n], linestyle="--", linewidth=0.6)
@@ -157,5 +163,4 @@ def save(fig, stem: Path) -> list[Path]:
     paths = figure_paths(Path(stem))
     for path in paths:
         fig.savefig(path, dpi=150)
-    plt.close(fig)
     return paths

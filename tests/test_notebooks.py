@@ -21,7 +21,6 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
                for cell in notebook.cells if cell.cell_type == "code"), "stored outputs"
     monkeypatch.setenv("PCLJAX_NOTEBOOK_STEPS", "6000")
     monkeypatch.setenv("TMPDIR", str(tmp_path))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
     # raises CellExecutionError, naming the cell, if any cell raises
     NotebookClient(notebook, timeout=900, kernel_name="python3",
                    resources={"metadata": {"path": str(tmp_path)}}).execute()
