@@ -1,6 +1,18 @@
-"""Shared tiny configurations, so the suite compiles each program once."""
+"""Shared tiny configurations, so the suite compiles each program once, and a
+persistent compilation cache shared by the tests and their subprocesses: every CLI
+test builds its trainer anew, and identical programs then compile only once."""
 
+import os
+import tempfile
+
+import jax
 import pytest
+
+CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                              tempfile.mkdtemp(prefix="pcljax-test-xla-cache-"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+jax.config.update("jax_compilation_cache_dir", CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 from pcljax.config import resolve
 

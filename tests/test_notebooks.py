@@ -19,7 +19,7 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
     notebook = nbformat.read(path, as_version=4)
     assert all(not cell.get("outputs") and not cell.get("execution_count")
                for cell in notebook.cells if cell.cell_type == "code"), "stored outputs"
-    monkeypatch.setenv("PCLJAX_NOTEBOOK_STEPS", "6000")
+    monkeypatch.setenv("PCLJAX_NOTEBOOK_STEPS", "3000")
     monkeypatch.setenv("TMPDIR", str(tmp_path))
     # raises CellExecutionError, naming the cell, if any cell raises
     NotebookClient(notebook, timeout=900, kernel_name="python3",

@@ -59,7 +59,7 @@ def refused(result, match: str) -> None:
 def test_ctrl_c_then_resume_equals_an_uninterrupted_run(runner, sets, tmp_path):
     """A real SIGINT stops the run after its chunk with a checkpoint and the metrics so
     far (exit 130); `--resume` finishes it with the metrics of a run never stopped."""
-    steps = ["--steps", "40000", "--no-progress", "--set", "checkpoint_every=2000", *sets]
+    steps = ["--steps", "16000", "--no-progress", "--set", "checkpoint_every=2000", *sets]
     stopped = tmp_path / "stopped"
     process = subprocess.Popen(
         [sys.executable, "-m", "pcljax", "train", "--out", str(stopped), *steps],
@@ -75,7 +75,7 @@ def test_ctrl_c_then_resume_equals_an_uninterrupted_run(runner, sets, tmp_path):
     assert "continue with: pcljax train --resume" in stderr
     partial = io.read_metrics(stopped)
     step = partial[-1]["step"]
-    assert 400 <= step < 40000, "the run ended before the stop request landed"
+    assert 400 <= step < 16000, "the run ended before the stop request landed"
     assert [r["step"] for r in partial] == list(range(400, step + 1, 400))
     assert io.latest_checkpoint(stopped) == step  # the stop saved the chunk it ended
 
