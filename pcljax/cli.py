@@ -20,6 +20,7 @@ app.add_typer(config_app, name="config")
 
 
 def fail(message: str, code: int = 2) -> None:
+    """Print a one-line error and exit (2: refused input)."""
     typer.echo(f"pcljax: error: {message}", err=True)
     raise typer.Exit(code)
 
@@ -77,6 +78,7 @@ def resolve_options(config, overrides, vary, strategy, adaptive_quantiles, **fie
 
 
 def tensorboard_choice(tensorboard: bool | None) -> bool | None:
+    """--tensorboard as given; refuses it when tensorboardX is missing."""
     from pcljax.runner import tensorboard_available
 
     if tensorboard and not tensorboard_available():
@@ -159,6 +161,7 @@ def train(
 
 
 def parse_goals(items: list[str]) -> list[list[float]]:
+    """--goals values ("x" or "x,y") as lists of floats."""
     try:
         return [[float(x) for x in item.split(",")] for item in items]
     except ValueError:

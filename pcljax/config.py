@@ -187,6 +187,7 @@ TRACED = (
 
 
 def get(config: Any, dotted: str) -> Any:
+    """The value of a dotted field name, e.g. get(config, "sac.tau")."""
     for part in dotted.split("."):
         config = getattr(config, part)
     return config

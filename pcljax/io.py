@@ -36,6 +36,7 @@ CHECKPOINTS_KEPT = 2
 
 
 def package_version() -> str:
+    """The installed pcljax version ("unknown" from an uninstalled source tree)."""
     try:
         return version("pcljax")
     except PackageNotFoundError:  # running from a source tree that is not installed
@@ -119,6 +120,7 @@ def to_jsonable(value: Any) -> Any:
 
 
 def append_metrics(path: Path, record: dict) -> None:
+    """Append one record to the metrics log and flush it to disk."""
     with open(path / METRICS_FILE, "a") as f:
         f.write(json.dumps(record) + "\n")
         f.flush()

@@ -160,6 +160,7 @@ def figure_paths(stem: Path) -> list[Path]:
 
 
 def save(fig, stem: Path) -> list[Path]:
+    """Write `fig` as `stem`.png and `stem`.pdf; return their paths."""
     paths = figure_paths(Path(stem))
     for path in paths:
         fig.savefig(path, dpi=150)

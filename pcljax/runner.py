@@ -46,6 +46,7 @@ def chosen_goals(summary: dict) -> list[list]:
 
 
 def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict:
+    """The JSON record of one chunk's summaries (NaN as null, one value per run)."""
     record = {"step": step, "env_steps_per_s": steps / seconds, "chunk_seconds": seconds}
     for name, value in summary.items():
         if name in ("chosen_goals", "chosen_mask", "first_nonfinite"):
@@ -119,6 +120,7 @@ class TensorBoard:
 
 
 def tensorboard_available() -> bool:
+    """Whether the `tensorboard` extra (tensorboardX) is installed."""
     try:
         import tensorboardX  # noqa: F401
     except ImportError:

@@ -8,13 +8,14 @@ import tempfile
 import jax
 import pytest
 
+from pcljax.config import resolve
+
 CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                               tempfile.mkdtemp(prefix="pcljax-test-xla-cache-"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 jax.config.update("jax_compilation_cache_dir", CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
-from pcljax.config import resolve
 
 TINY = [
     "sac.hidden=[32, 32]",
