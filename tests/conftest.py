@@ -2,7 +2,9 @@
 persistent compilation cache shared by the tests and their subprocesses: every CLI
 test builds its trainer anew, and identical programs then compile only once."""
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import jax
@@ -10,8 +12,10 @@ import pytest
 
 from pcljax.config import resolve
 
-CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                              tempfile.mkdtemp(prefix="pcljax-test-xla-cache-"))
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="pcljax-test-xla-cache-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], True)
+CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"]
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 jax.config.update("jax_compilation_cache_dir", CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
