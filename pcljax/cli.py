@@ -220,9 +220,9 @@ def evaluate(
             typer.echo(name.ljust(18) + "".join(f"{v:8.2f}" for v in per_goal[:, n]))
         typer.echo("coverage".ljust(18) + "".join(f"{v:8.3f}" for v in per_goal.mean(axis=1)))
     if trajectories is not None:
-        from pcljax.trainer import make_train
+        import envs
 
-        env = make_train(config).env
+        env = envs.make(config.env, **config.env_options)
         success = report["success"][run_index].reshape(-1)
         written = plots.plot_trajectories(
             env, np.repeat(report["goals"], report["attempts"], axis=0),

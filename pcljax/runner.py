@@ -190,8 +190,9 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer, resume_step:
         state, step = io.load_checkpoint(out, template, resume_step)
         state = shard_runs(state, runs)
         sizes = _remaining_chunks(trainer, step)
-        records = [r for r in io.read_metrics(out) if r["step"] <= step]
-        stale = len(io.read_metrics(out)) - len(records)
+        logged = io.read_metrics(out)
+        records = [r for r in logged if r["step"] <= step]
+        stale = len(logged) - len(records)
         console.print(f"resuming {out} at env step {step} of {config.steps}"
                       + (f" ({stale} later record(s) are recomputed)" if stale else ""))
     # no donation: the state before a chunk is the last good one if the chunk diverges

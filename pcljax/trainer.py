@@ -438,9 +438,10 @@ class Trainer:
 
 def all_finite(tree: Any) -> jax.Array:
     """Per run (leading axis), whether every float in `tree` is finite."""
+    leaves = jax.tree.leaves(tree)
     flags = [jnp.all(jnp.isfinite(leaf.reshape(leaf.shape[0], -1)), axis=1)
-             for leaf in jax.tree.leaves(tree) if jnp.issubdtype(leaf.dtype, jnp.floating)]
-    return jnp.all(jnp.stack(flags), axis=0)
+             for leaf in leaves if jnp.issubdtype(leaf.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(flags), axis=0) if flags else jnp.ones(leaves[0].shape[0], bool)
 
 
 def summarise(trace: dict, success: jax.Array) -> dict:
