@@ -6,8 +6,10 @@ stopped by Ctrl-C exits 130 after its checkpoint; a diverged run exits 1.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -86,6 +88,19 @@ def tensorboard_choice(tensorboard: bool | None) -> bool | None:
     return tensorboard
 
 
+@contextlib.contextmanager
+def stops_reported(out: Path) -> Iterator[None]:
+    """A diverged run exits 1, an interrupted one 130, each with its one line."""
+    from pcljax import runner
+
+    try:
+        yield
+    except runner.DivergedError as error:
+        fail(str(error), code=1)
+    except KeyboardInterrupt:
+        fail(f"interrupted; the newest checkpoint in {out} stays valid", code=130)
+
+
 @app.command()
 def train(
     env: EnvOption = None,
@@ -128,14 +143,11 @@ def train(
         if given:
             fail(f"--resume continues the run with its own config; drop --{given[0]}")
         try:
-            records = runner.resume(resume, progress=progress, tensorboard=tensorboard)
             cfg = io.open_run(resume)
+            with stops_reported(resume):
+                records = runner.resume(resume, progress=progress, tensorboard=tensorboard)
         except (io.RunDirError, ConfigError, ValueError) as error:
             fail(str(error))
-        except runner.DivergedError as error:
-            fail(str(error), code=1)
-        except KeyboardInterrupt:
-            fail(f"interrupted; the newest checkpoint in {resume} stays valid", code=130)
     else:
         cfg = resolve_options(config, overrides, vary, strategy, adaptive_quantiles,
                               env=env, curriculum=curriculum, steps=steps, seeds=seeds,
@@ -149,13 +161,9 @@ def train(
             trainer = make_train(cfg)  # refuses an unknown env/curriculum before writing
         except (ConfigError, io.RunDirError, ValueError) as error:
             fail(str(error))
-        try:
+        with stops_reported(out):
             records = runner.run(cfg, out, overwrite=overwrite, progress=progress,
                                  trainer=trainer, tensorboard=tensorboard)
-        except runner.DivergedError as error:
-            fail(str(error), code=1)
-        except KeyboardInterrupt:
-            fail(f"interrupted; the newest checkpoint in {out} stays valid", code=130)
     if not runner.finished(cfg, records):
         raise typer.Exit(130)
 

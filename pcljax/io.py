@@ -139,13 +139,11 @@ def read_metrics(path: str | Path) -> list[dict]:
     return records
 
 
-def keep_metrics_until(path: Path, step: int) -> int:
+def keep_metrics_until(path: Path, step: int) -> None:
     """Drop the records after env step `step` (a resumed run recomputes them from the
-    checkpoint of that step); return how many were dropped."""
-    records = read_metrics(path)
-    kept = [r for r in records if r["step"] <= step]
+    checkpoint of that step)."""
+    kept = [r for r in read_metrics(path) if r["step"] <= step]
     write_atomic(path / METRICS_FILE, "".join(json.dumps(r) + "\n" for r in kept))
-    return len(records) - len(kept)
 
 
 # ------------------------------------------------------------------ checkpoints

@@ -159,6 +159,14 @@ def resume(out: str | Path, console: Console | None = None, progress: bool = Tru
     return _drive(config, out, make_train(config), step, console, progress, tensorboard)
 
 
+def restore(trainer: Trainer, out: Path, step: int | None = None):
+    """(state, env step) of run folder `out`'s newest (or given) checkpoint, restored into
+    the structure `trainer.init` gives its config (host arrays, not yet sharded)."""
+    config = trainer.config
+    template = jax.eval_shape(trainer.init, run_keys(config), stack_hyperparameters(config))
+    return io.load_checkpoint(out, template, step)
+
+
 def _remaining_chunks(trainer: Trainer, step: int) -> list[int]:
     """Chunk sizes (loop iterations) after env step `step`, a chunk boundary."""
     sizes, done = trainer.chunk_sizes(), step // trainer.config.num_envs
@@ -186,8 +194,7 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer, resume_step:
         state = jax.jit(trainer.init)(shard_runs(run_keys(config), runs), hp)
         sizes, step, records, stale = trainer.chunk_sizes(), 0, [], 0
     else:
-        template = jax.eval_shape(trainer.init, run_keys(config), hp)
-        state, step = io.load_checkpoint(out, template, resume_step)
+        state, step = restore(trainer, out, resume_step)
         state = shard_runs(state, runs)
         sizes = _remaining_chunks(trainer, step)
         logged = io.read_metrics(out)
@@ -235,7 +242,7 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer, resume_step:
                 record = metrics_record(summary, step, seconds, n * config.num_envs * runs)
                 records.append(record)
                 if stale:  # a resumed run replaces the records past its checkpoint now
-                    io.keep_metrics_until(out, step - n * config.num_envs)
+                    io.keep_metrics_until(out, resume_step)
                     stale = 0
                 io.append_metrics(out, record)
                 if board is not None:
@@ -306,9 +313,7 @@ def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
                 f"[{env.goal_low.tolist()}, {env.goal_high.tolist()}] of {config.env}")
     if attempts is not None and attempts < 1:
         raise io.RunDirError(f"attempts must be >= 1, got {attempts}")
-    hp = stack_hyperparameters(config)
-    template = jax.eval_shape(trainer.init, run_keys(config), hp)
-    state, step = io.load_checkpoint(out, template)
+    state, step = restore(trainer, out)
     targets = eval_goal_set(env, goals, attempts)
     keys = jax.random.split(jax.random.key(seed), config.runs)
 
