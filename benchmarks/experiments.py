@@ -1,0 +1,215 @@
+"""The paper's experiments: train each packaged experiment config under two settings
+and report final coverage beside the paper's numbers.
+
+    python -m benchmarks.experiments run --out experiments            # all, 150k steps
+    python -m benchmarks.experiments run --out experiments --only dc_motor-pcl \\
+        --settings defaults --seeds 5
+    python -m benchmarks.experiments report experiments --out docs
+
+Settings:
+  paper     the packaged config as it is: the hyperparameters of the paper's best trial
+            (exp_1 of its appendix table)
+  defaults  only what defines the experiment (env, curriculum, strategy, adaptive
+            quantiles, steps) taken from the packaged config; every hyperparameter at
+            pcljax's default
+
+`run` writes one run folder per (setting, experiment) under OUT/<setting>/<name>, plus
+`experiment.json` there (wall time, machine). A complete folder is skipped and one with a
+checkpoint is resumed, so an interrupted `run` continues where it stopped. Start one
+process per experiment (`--only`) to run several side by side on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: the paper's experiments in its order: (packaged config, group of the report)
+EXPERIMENTS = {
+    "dc_motor-uniform": "DC motor",
+    "dc_motor-pcl": "DC motor",
+    "bidirectional-uniform": "Bidirectional maze",
+    "bidirectional-pcl": "Bidirectional maze",
+    "square21-uniform": "21x21 maze",
+    "square21-pcl": "21x21 maze",
+    "square21-pcl-weighted": "21x21 maze",
+    "square21-pcl-multiweighted": "21x21 maze",
+    "square21-pcl-adaptive": "21x21 maze",
+    "square21-pcl-weighted-adaptive": "21x21 maze",
+    "square21-pcl-multiweighted-adaptive": "21x21 maze",
+}
+SETTINGS = ("paper", "defaults")
+#: fields a "defaults" experiment keeps from its packaged config (dotted names)
+DEFINING = ("env", "env_options", "curriculum", "steps", "pcl.strategy",
+            "pcl.adaptive_quantiles")
+#: the paper's reported final coverage at 150k steps, per experiment: its three best tuned
+#: trials (exp_1..exp_3) where it lists them, else the single number it gives
+PAPER = {
+    "dc_motor-uniform": "0.9 (all three trials reach it)",
+    "dc_motor-pcl": "0.9 (all three trials, earlier than uniform)",
+    "bidirectional-uniform": "0.5 / 0.25 / 0.25",
+    "bidirectional-pcl": "1.0 / 0.5 / 0.5",
+    "square21-uniform": "0.188",
+    "square21-pcl": "0.272",
+    "square21-pcl-weighted": "0.154",
+    "square21-pcl-multiweighted": "0.200",
+    "square21-pcl-adaptive": "0.196",
+    "square21-pcl-weighted-adaptive": "0.351",
+    "square21-pcl-multiweighted-adaptive": "0.304",
+}
+RECORD = "experiment.json"
+
+
+def experiment_config(name: str, setting: str, seeds: int, steps: int | None = None):
+    """The TrainConfig of experiment `name` under `setting`, with `seeds` seeds (and
+    `steps` env steps per run instead of the experiment's, if given)."""
+    from pcljax.config import from_dict, get, load_file, validate
+
+    if setting not in SETTINGS:
+        raise ValueError(f"unknown setting {setting!r}; choose from {', '.join(SETTINGS)}")
+    data = load_file(name)
+    if setting == "defaults":
+        packaged, data = from_dict(data), {}
+        for dotted in DEFINING:
+            *sections, key = dotted.split(".")
+            node = data
+            for section in sections:
+                node = node.setdefault(section, {})
+            node[key] = get(packaged, dotted)
+    data["seeds"] = seeds
+    if steps is not None:
+        data["steps"] = steps
+    return validate(from_dict(data))
+
+
+def machine() -> dict:
+    """The hardware and software an experiment ran on."""
+    import jax
+
+    device = jax.devices()[0]
+    cpu = platform.processor() or platform.machine()
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    return {"device": device.device_kind, "platform": device.platform,
+            "devices": len(jax.local_devices()), "cpu": cpu, "cores": os.cpu_count(),
+            "jax": jax.__version__}
+
+
+def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int,
+                    steps: int | None) -> None:
+    """Train each (setting, experiment) into OUT/<setting>/<name>, skipping complete
+    folders and resuming ones with a checkpoint."""
+    from pcljax import io, runner
+
+    for setting in settings:
+        for name in names:
+            folder = out / setting / name
+            config = experiment_config(name, setting, seeds, steps)
+            record_file = folder / RECORD
+            previous = json.loads(record_file.read_text()) if record_file.exists() else {}
+            t0 = time.perf_counter()
+            if folder.exists() and io.latest_checkpoint(folder) is not None:
+                records = io.read_metrics(folder)
+                if runner.finished(io.open_run(folder), records):
+                    print(f"{setting}/{name}: complete, skipped", flush=True)
+                    continue
+                records = runner.resume(folder, progress=False, tensorboard=False)
+            else:
+                # a folder without a checkpoint holds nothing a resume could use
+                records = runner.run(config, folder, overwrite=True, progress=False,
+                                     tensorboard=False)
+            wall = time.perf_counter() - t0 + previous.get("wall_s", 0.0)
+            summary = {"experiment": name, "setting": setting, "wall_s": wall,
+                       "train_s": sum(r["chunk_seconds"] for r in records),
+                       "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M")}
+            io.write_atomic(record_file, json.dumps(summary, indent=2) + "\n")
+            final = np.round(records[-1]["coverage"], 3).tolist()
+            print(f"{setting}/{name}: final coverage {final} in {wall:.0f} s", flush=True)
+
+
+def first_reach(steps: np.ndarray, coverage: np.ndarray, level: float) -> list:
+    """Per seed, the first evaluated env step with coverage >= `level` (None: never)."""
+    reached = coverage >= level - 1e-9
+    return [int(steps[np.argmax(column)]) if column.any() else None for column in reached.T]
+
+
+def summarise(folder: Path) -> dict:
+    """One report row of a run folder: final coverage per seed and its statistics, the
+    first step each seed reached 0.9, wall time and device."""
+    from pcljax import plots
+
+    steps, coverage = plots.coverage_curves(folder)
+    final = coverage[-1]
+    record = json.loads((folder / RECORD).read_text()) if (folder / RECORD).exists() else {}
+    reach = first_reach(steps, coverage, 0.9)
+    return {"final": final.round(3).tolist(), "mean": float(final.mean()),
+            "std": float(final.std()), "steps": int(steps[-1]), "reach_0.9": reach,
+            "wall_s": record.get("wall_s"), "device": record.get("machine", {}).get("device")}
+
+
+def report(out: Path, figures: Path | None) -> str:
+    """Markdown tables (one per setting) of the run folders under `out`, beside the
+    paper's numbers; coverage figures per task group into `figures`."""
+    from pcljax import plots
+
+    lines = []
+    for setting in SETTINGS:
+        folders = {name: out / setting / name for name in EXPERIMENTS
+                   if (out / setting / name / "metrics.jsonl").exists()}
+        if not folders:
+            continue
+        lines += [f"### Setting: {setting}", "",
+                  "| task | experiment | paper | ours: final coverage per seed | mean +- sd "
+                  "| first step >= 0.9 per seed | steps | wall s | device |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for name, folder in folders.items():
+            row = summarise(folder)
+            reach = " / ".join("-" if s is None else f"{s // 1000}k" for s in row["reach_0.9"])
+            wall = "" if row["wall_s"] is None else f"{row['wall_s']:.0f}"
+            lines.append(
+                f"| {EXPERIMENTS[name]} | {name} | {PAPER[name]} | "
+                f"{' / '.join(f'{c:.2f}' for c in row['final'])} | {row['mean']:.3f} +- "
+                f"{row['std']:.3f} | {reach} | {row['steps'] // 1000}k | {wall} | "
+                f"{row['device'] or ''} |")
+        lines.append("")
+        if figures is not None:
+            for group in dict.fromkeys(EXPERIMENTS.values()):
+                runs = [f for n, f in folders.items() if EXPERIMENTS[n] == group]
+                if runs:
+                    target = figures / f"{setting}-{group.lower().replace(' ', '-')}"
+                    target.mkdir(parents=True, exist_ok=True)
+                    plots.plot_coverage(runs, target, per_seed=False)
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    train = commands.add_parser("run", help="train the experiments")
+    train.add_argument("--out", type=Path, required=True, help="folder of the run folders")
+    train.add_argument("--only", nargs="+", choices=list(EXPERIMENTS),
+                       default=list(EXPERIMENTS), help="experiments (default: all)")
+    train.add_argument("--settings", nargs="+", choices=SETTINGS, default=list(SETTINGS))
+    train.add_argument("--seeds", type=int, default=3, help="seeds per experiment")
+    train.add_argument("--steps", type=int, help="env steps per run (default: 150k, the "
+                       "paper's)")
+    show = commands.add_parser("report", help="markdown tables and figures")
+    show.add_argument("folder", type=Path, help="the --out folder of `run`")
+    show.add_argument("--figures", type=Path, help="folder for the coverage figures")
+    args = parser.parse_args()
+    if args.command == "run":
+        run_experiments(args.out, args.only, args.settings, args.seeds, args.steps)
+    else:
+        print(report(args.folder, args.figures))
+
+
+if __name__ == "__main__":
+    main()
