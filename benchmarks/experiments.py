@@ -25,6 +25,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -135,6 +137,25 @@ def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int
             print(f"{setting}/{name}: final coverage {final} in {wall:.0f} s", flush=True)
 
 
+def run_parallel(args: argparse.Namespace) -> None:
+    """`run` with one child process per (setting, experiment), each logging to
+    OUT/<setting>/<name>.log; fails if any child failed."""
+    children = []
+    for setting in args.settings:
+        for name in args.only:
+            command = [sys.executable, "-m", "benchmarks.experiments", "run", "--out",
+                       str(args.out), "--only", name, "--settings", setting, "--seeds",
+                       str(args.seeds), *(["--steps", str(args.steps)] if args.steps else [])]
+            log = args.out / setting / f"{name}.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            with open(log, "w") as handle:
+                children.append((f"{setting}/{name}", subprocess.Popen(
+                    command, stdout=handle, stderr=subprocess.STDOUT)))
+    failed = [label for label, child in children if child.wait() != 0]
+    if failed:
+        raise SystemExit(f"failed: {', '.join(failed)} (see their .log files)")
+
+
 def first_reach(steps: np.ndarray, coverage: np.ndarray, level: float) -> list:
     """Per seed, the first evaluated env step with coverage >= `level` (None: never)."""
     reached = coverage >= level - 1e-9
@@ -201,11 +222,15 @@ def main() -> None:
     train.add_argument("--seeds", type=int, default=3, help="seeds per experiment")
     train.add_argument("--steps", type=int, help="env steps per run (default: 150k, the "
                        "paper's)")
+    train.add_argument("--parallel", action="store_true", help="one process per experiment, "
+                       "all side by side (a GPU's small-batch work leaves it mostly idle)")
     show = commands.add_parser("report", help="markdown tables and figures")
     show.add_argument("folder", type=Path, help="the --out folder of `run`")
     show.add_argument("--figures", type=Path, help="folder for the coverage figures")
     args = parser.parse_args()
-    if args.command == "run":
+    if args.command == "run" and args.parallel:
+        run_parallel(args)
+    elif args.command == "run":
         run_experiments(args.out, args.only, args.settings, args.seeds, args.steps)
     else:
         print(report(args.folder, args.figures))
