@@ -1,4 +1,4 @@
-"""`pcljax` command line: `train`, `eval`, `plot` and `config show/list`.
+"""`pcljax` command line: `train`, `sweep`, `eval`, `plot` and `config show/list`.
 
 Every refusal is one line on stderr and exit status 2, with nothing written. A run
 stopped by Ctrl-C exits 130 after its checkpoint; a diverged run exits 1.
@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.console import Console
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Goal-conditioned RL with probabilistic curriculum learning, in JAX.")
@@ -165,6 +166,78 @@ def train(
             records = runner.run(cfg, out, overwrite=overwrite, progress=progress,
                                  trainer=trainer, tensorboard=tensorboard)
     if not runner.finished(cfg, records):
+        raise typer.Exit(130)
+
+
+@app.command()
+def sweep(
+    study: Annotated[str, typer.Option(help="Study name in the storage.")] = "pcljax",
+    storage: Annotated[str, typer.Option(
+        help="Optuna storage: an RDB URL (sqlite:///sweep.db, postgresql://...) or "
+             "journal:PATH. Processes sharing it work on one study.")
+    ] = "sqlite:///pcljax-sweep.db",
+    trials: Annotated[int, typer.Option(
+        help="Finished (complete or pruned) trials the study should reach; run the same "
+             "command again to continue a stopped sweep.")] = 20,
+    batch: Annotated[int, typer.Option(
+        help="Trials asked at a time; those that share their shapes train as one "
+             "vmapped batch.")] = 4,
+    space: Annotated[str, typer.Option(
+        help="paper: the paper's bounds table; traced: only its traced values (every "
+             "trial of a batch shares one compiled program).")] = "paper",
+    prune: Annotated[bool, typer.Option(
+        help="Stop trials below the median coverage of finished ones.")] = True,
+    sampler_seed: Annotated[int | None, typer.Option(help="Seed of the TPE sampler.")] = None,
+    env: EnvOption = None,
+    curriculum: CurriculumOption = None,
+    steps: StepsOption = None,
+    seeds: Annotated[int | None, typer.Option(help="Seeds per trial.")] = None,
+    seed: SeedOption = None,
+    num_envs: NumEnvsOption = None,
+    config: ConfigOption = None,
+    strategy: StrategyOption = None,
+    adaptive_quantiles: AdaptiveOption = None,
+    overrides: SetOption = None,
+) -> None:
+    """Tune hyperparameters with Optuna's TPE over the paper's bounds table; the
+    objective is final coverage. Other values come from the config and options."""
+    import optuna
+
+    from pcljax import sweep as tuning
+    from pcljax.config import ConfigError
+    from pcljax.runner import stop_requests
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # our own lines say what happens
+
+    base = resolve_options(config, overrides, None, strategy, adaptive_quantiles, env=env,
+                           curriculum=curriculum, steps=steps, seeds=seeds, seed=seed,
+                           num_envs=num_envs)
+    console = Console(stderr=True)
+    try:
+        if trials < 1 or batch < 1:
+            raise ConfigError(f"--trials and --batch must be >= 1, got {trials}, {batch}")
+        tuning.search_space(base, space)
+        from pcljax.trainer import make_train
+        make_train(base)  # refuses an unknown env/curriculum before the study is made
+        opened = tuning.open_study(study, storage, base, space, prune, sampler_seed)
+    except (ConfigError, ValueError) as error:
+        fail(str(error))
+    console.print(f"study {study!r} in {storage}: "
+                  f"{tuning.finished_trials(opened)} of {trials} trials finished")
+    with stop_requests(console) as stop:
+        try:
+            tuning.sweep(base, opened, trials, batch, space, console.print, stop)
+        except KeyboardInterrupt:
+            fail(f"interrupted; running trials are queued again in {storage}", code=130)
+    if tuning.finished_trials(opened) < trials:
+        console.print(f"stopped; continue with the same command (--study {study} "
+                      f"--storage {storage})")
+    complete = [t for t in opened.trials if t.value is not None]
+    if complete:
+        best = opened.best_trial
+        console.print(f"best: trial {best.number}, final coverage {best.value:.3f}")
+        typer.echo(" ".join(f"--set '{item}'" for item in tuning.best_overrides(opened)))
+    if tuning.finished_trials(opened) < trials:
         raise typer.Exit(130)
 
 
