@@ -229,15 +229,17 @@ def sweep(
             tuning.sweep(base, opened, trials, batch, space, console.print, stop)
         except KeyboardInterrupt:
             fail(f"interrupted; running trials are queued again in {storage}", code=130)
-    if tuning.finished_trials(opened) < trials:
-        console.print(f"stopped; continue with the same command (--study {study} "
-                      f"--storage {storage})")
-    complete = [t for t in opened.trials if t.value is not None]
-    if complete:
+    finished = tuning.finished_trials(opened)
+    if finished < trials and not stop.is_set():
+        console.print(f"{trials - finished} trial(s) are running in other processes (or "
+                      f"were left by one that died under {tuning.STALE_SECONDS:.0f} s ago)")
+    if any(t.value is not None for t in opened.trials):
         best = opened.best_trial
         console.print(f"best: trial {best.number}, final coverage {best.value:.3f}")
         typer.echo(" ".join(f"--set '{item}'" for item in tuning.best_overrides(opened)))
-    if tuning.finished_trials(opened) < trials:
+    if stop.is_set():
+        console.print(f"stopped; continue with the same command (--study {study} "
+                      f"--storage {storage})")
         raise typer.Exit(130)
 
 
