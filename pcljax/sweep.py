@@ -151,12 +151,14 @@ def open_study(name: str, storage_url: str, base: TrainConfig, space: str, pruni
                sampler_seed: int | None = None):
     """Create study `name` or load it; a loaded study must have the same base config and
     space. TPE with a constant liar (trials asked together get distinct suggestions);
-    median pruning once 5 trials have finished, from the second evaluation on."""
+    median pruning once 5 trials have finished, from a quarter of the run on (early
+    coverage is near zero and says little)."""
     import optuna
 
     storage = open_storage(storage_url)
     sampler = optuna.samplers.TPESampler(seed=sampler_seed, constant_liar=True)
-    pruner = (optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=1)
+    pruner = (optuna.pruners.MedianPruner(n_startup_trials=5,
+                                             n_warmup_steps=base.steps // 4)
               if pruning else optuna.pruners.NopPruner())
     study = optuna.create_study(study_name=name, storage=storage, sampler=sampler,
                                 pruner=pruner, direction="maximize", load_if_exists=True)
