@@ -214,9 +214,7 @@ def sweep(
                            num_envs=num_envs)
     console = Console(stderr=True)
     try:
-        if trials < 1 or batch < 1:
-            raise ConfigError(f"--trials and --batch must be >= 1, got {trials}, {batch}")
-        tuning.search_space(base, space)
+        tuning.check_base(base, trials, batch, space)
         from pcljax.trainer import make_train
         make_train(base)  # refuses an unknown env/curriculum before the study is made
         opened = tuning.open_study(study, storage, base, space, prune, sampler_seed)
@@ -224,7 +222,8 @@ def sweep(
         fail(str(error))
     console.print(f"study {study!r} in {storage}: "
                   f"{tuning.finished_trials(opened)} of {trials} trials finished")
-    with stop_requests(console) as stop:
+    with stop_requests(console, "stopping after this chunk (unfinished trials are queued "
+                       "again)") as stop:
         try:
             tuning.sweep(base, opened, trials, batch, space, console.print, stop)
         except KeyboardInterrupt:
@@ -233,7 +232,7 @@ def sweep(
     if finished < trials and not stop.is_set():
         console.print(f"{trials - finished} trial(s) are running in other processes (or "
                       f"were left by one that died under {tuning.STALE_SECONDS:.0f} s ago)")
-    if any(t.value is not None for t in opened.trials):
+    if any(t.state == optuna.trial.TrialState.COMPLETE for t in opened.trials):
         best = opened.best_trial
         console.print(f"best: trial {best.number}, final coverage {best.value:.3f}")
         typer.echo(" ".join(f"--set '{item}'" for item in tuning.best_overrides(opened)))

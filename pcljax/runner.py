@@ -68,9 +68,11 @@ def divergence(summary: dict) -> str | None:
 
 
 @contextlib.contextmanager
-def stop_requests(console: Console) -> Iterator[threading.Event]:
-    """An event set by the first SIGINT/SIGTERM; the second SIGINT interrupts at once.
-    Outside the main thread (where signals cannot be caught) the event is never set."""
+def stop_requests(console: Console, notice: str = "stopping after this chunk (a checkpoint "
+                  "is saved)") -> Iterator[threading.Event]:
+    """An event set by the first SIGINT/SIGTERM (which prints `notice`); the second SIGINT
+    interrupts at once. Outside the main thread (where signals cannot be caught) the
+    event is never set."""
     requested = threading.Event()
     if threading.current_thread() is not threading.main_thread():
         yield requested
@@ -80,8 +82,7 @@ def stop_requests(console: Console) -> Iterator[threading.Event]:
         if requested.is_set() and signum == signal.SIGINT:
             raise KeyboardInterrupt
         requested.set()
-        console.print("[yellow]stopping after this chunk (a checkpoint is saved); "
-                      "Ctrl-C again to stop at once[/]")
+        console.print(f"[yellow]{notice}; Ctrl-C again to stop at once[/]")
 
     previous = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

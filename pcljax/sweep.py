@@ -10,16 +10,16 @@ pruner stops hopeless ones: their runs leave the batch, which goes on without th
 The study lives in an Optuna storage (an RDB URL such as `sqlite:///sweep.db`, the
 default, or `journal:PATH`, a journal file), so several processes or machines can work
 on one study and a stopped sweep continues where it was. A trial that was running when
-its process died is retried once its heartbeat is stale.
+its process died is queued again (by any worker, before it asks for more trials) once
+its heartbeat is `STALE_SECONDS` old.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
@@ -36,7 +36,7 @@ from pcljax.config import (
     to_dict,
     validate,
 )
-from pcljax.trainer import make_train, run_keys
+from pcljax.trainer import Trainer, make_train, run_keys
 
 #: seconds between a running trial's heartbeats, and the age at which a running trial
 #: counts as abandoned (its process died) and is retried
@@ -137,7 +137,11 @@ def open_storage(url: str):
     if url.startswith("journal:"):
         from optuna.storages.journal import JournalFileBackend
 
-        return optuna.storages.JournalStorage(JournalFileBackend(url.removeprefix("journal:")))
+        try:
+            return optuna.storages.JournalStorage(
+                JournalFileBackend(url.removeprefix("journal:")))
+        except OSError as error:
+            raise ConfigError(f"cannot open storage {url}: {error}") from None
     if "://" not in url:
         raise ConfigError(f"storage {url!r} is neither an RDB URL (sqlite:///sweep.db, "
                           "postgresql://...) nor journal:PATH")
@@ -175,7 +179,8 @@ def open_study(name: str, storage_url: str, base: TrainConfig, space: str, pruni
 
 def retry_abandoned(study, now: float | None = None) -> int:
     """Fail the running trials whose heartbeat is older than `STALE_SECONDS` (their
-    process died) and queue their values again; return how many."""
+    process died) and queue their values again; return how many. A trial another
+    worker retries at the same moment is left to it."""
     from optuna.trial import TrialState
 
     now = time.time() if now is None else now
@@ -183,34 +188,13 @@ def retry_abandoned(study, now: float | None = None) -> int:
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         beat = trial.user_attrs.get("heartbeat", trial.datetime_start.timestamp())
         if now - beat > STALE_SECONDS:
-            study.tell(trial.number, state=TrialState.FAIL)
+            try:
+                study.tell(trial.number, state=TrialState.FAIL)
+            except (ValueError, RuntimeError):  # finished meanwhile, by its owner or a peer
+                continue
             study.enqueue_trial(trial.params, user_attrs={"retry_of": trial.number})
             retried += 1
     return retried
-
-
-@contextlib.contextmanager
-def heartbeats(trials: list) -> Iterator[set[int]]:
-    """Record a heartbeat on each of `trials` every `HEARTBEAT_SECONDS` meanwhile; yields
-    the set of trial numbers already told (no more heartbeats for those)."""
-    stop = threading.Event()
-
-    def beat() -> None:
-        while True:
-            for trial in trials:
-                if trial.number not in finished:
-                    trial.set_user_attr("heartbeat", time.time())
-            if stop.wait(HEARTBEAT_SECONDS):
-                return
-
-    finished: set[int] = set()
-    beat_thread = threading.Thread(target=beat, daemon=True)
-    beat_thread.start()
-    try:
-        yield finished
-    finally:
-        stop.set()
-        beat_thread.join()
 
 
 def finished_trials(study) -> int:
@@ -221,7 +205,73 @@ def finished_trials(study) -> int:
                                 states=(TrialState.COMPLETE, TrialState.PRUNED)))
 
 
+class AskedTrials:
+    """The trials one worker asked for: heartbeats on those not yet told (a thread,
+    every `HEARTBEAT_SECONDS`), one `tell` each, and on leaving, the untold ones failed
+    and queued again with their values (they were stopped or broke off)."""
+
+    def __init__(self, study, trials: list):
+        self.study, self.trials = study, trials
+        self.told: set[int] = set()
+        self.counted = 0  # complete or pruned, told by this worker
+        self.lock = threading.Lock()
+        self.stopped = threading.Event()
+        self.thread = threading.Thread(target=self._beat, daemon=True)
+
+    def _beat(self) -> None:
+        while True:
+            for trial in self.trials:
+                with self.lock:
+                    if trial.number in self.told:
+                        continue
+                    try:
+                        trial.set_user_attr("heartbeat", time.time())
+                    except (ValueError, RuntimeError):  # finished by a peer's retry
+                        self.told.add(trial.number)
+            if self.stopped.wait(HEARTBEAT_SECONDS):
+                return
+
+    def tell(self, trial, **outcome) -> None:
+        from optuna.trial import TrialState
+
+        with self.lock:
+            self.told.add(trial.number)
+            self.study.tell(trial, **outcome)
+        if outcome.get("state", TrialState.COMPLETE) in (TrialState.COMPLETE,
+                                                         TrialState.PRUNED):
+            self.counted += 1
+
+    def __enter__(self) -> AskedTrials:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        from optuna.trial import TrialState
+
+        self.stopped.set()
+        self.thread.join()
+        for trial in self.trials:
+            if trial.number not in self.told:
+                self.told.add(trial.number)
+                self.study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
+                self.study.enqueue_trial(trial.params, user_attrs={"retry_of": trial.number})
+
+
 # ---------------------------------------------------------------------- training
+@dataclass
+class Program:
+    """A compiled training program, shared by every batch of one shape."""
+
+    trainer: Trainer
+    init: Callable
+    chunk: Callable
+
+    @classmethod
+    def build(cls, config: TrainConfig) -> Program:
+        trainer = make_train(config)
+        return cls(trainer, jax.jit(trainer.init), jax.jit(trainer.chunk, static_argnums=2))
+
+
 def take_runs(tree, runs: int, keep: np.ndarray):
     """The runs `keep` of a pytree whose leaves lead with the run axis."""
     return jax.tree.map(lambda x: x[keep] if getattr(x, "ndim", 0) and x.shape[0] == runs
@@ -237,130 +287,121 @@ def batch_inputs(configs: list[TrainConfig]) -> tuple[jax.Array, dict]:
     return jnp.tile(run_keys(configs[0]), len(configs)), hp
 
 
-def train_group(study, trials: list, configs: list[TrainConfig],
-                log: Callable[[str], None], stop: threading.Event) -> set[int]:
-    """Train trials that share one compiled program as one vmapped batch (each with the
-    base config's seeds), report coverage to the study after every evaluation and tell
-    it each trial's end: pruned, failed (non-finite) or its final coverage. Returns the
-    numbers of the trials told (all, unless `stop` ended the batch early)."""
+def train_group(asked: AskedTrials, program: Program, trials: list,
+                configs: list[TrainConfig], log: Callable[[str], None],
+                stop: threading.Event) -> None:
+    """Train trials that share `program` as one vmapped batch (each with the base
+    config's seeds), report coverage after every evaluation and tell each trial's end:
+    pruned, failed (non-finite) or its final coverage. Trials still running when `stop`
+    ends the batch early are left untold."""
     from optuna.trial import TrialState
 
     from pcljax.runner import divergence
 
     config = configs[0]
     seeds = config.seeds
-    trainer = make_train(config)
     keys, hp = batch_inputs(configs)
-    state = jax.jit(trainer.init)(keys, hp)
-    chunk = jax.jit(trainer.chunk, static_argnums=2)
+    state = program.init(keys, hp)
     alive = list(range(len(trials)))  # trial indices still in the batch, in run order
     curves: dict[int, list] = {i: [] for i in alive}
     step = 0
-    with heartbeats(trials) as finished:
 
-        def end(i: int, **outcome) -> None:
-            trial = trials[i]
-            trial.set_user_attr("coverage", curves[i])
-            study.tell(trial, **outcome)
-            finished.add(trial.number)
+    def end(i: int, **outcome) -> None:
+        trials[i].set_user_attr("coverage", curves[i])
+        asked.tell(trials[i], **outcome)
 
-        for n in trainer.chunk_sizes():
-            if stop.is_set():
-                break
-            state, summary = chunk(state, hp, n)
-            summary = jax.device_get(summary)
-            step += n * config.num_envs
-            coverage = np.asarray(summary["coverage"]).reshape(len(alive), seeds)
-            leaving = []
-            for row, i in enumerate(alive):
-                runs = slice(row * seeds, (row + 1) * seeds)
-                bad = divergence({"first_nonfinite": {
-                    name: np.atleast_1d(v)[runs]
-                    for name, v in summary["first_nonfinite"].items()}})
-                value = float(coverage[row].mean())
-                curves[i].append([step, value])
-                if bad is not None:
-                    trials[i].set_user_attr("diverged", bad)
-                    end(i, state=TrialState.FAIL)
-                    log(f"trial {trials[i].number}: non-finite {bad}; failed")
-                    leaving.append(row)
-                    continue
-                trials[i].report(value, step)
-                if step < config.steps and trials[i].should_prune():
-                    end(i, state=TrialState.PRUNED)
-                    log(f"trial {trials[i].number}: pruned at env step {step} "
-                        f"(coverage {value:.3f})")
-                    leaving.append(row)
-            if leaving:
-                keep_rows = [r for r in range(len(alive)) if r not in leaving]
-                keep = np.concatenate([np.arange(r * seeds, (r + 1) * seeds)
-                                       for r in keep_rows]) if keep_rows else np.array([], int)
-                total = len(alive) * seeds
-                alive = [alive[r] for r in keep_rows]
-                if not alive:
-                    break
-                state, hp = take_runs(state, total, keep), take_runs(hp, total, keep)
-        for i in alive:
-            if step >= config.steps:
-                end(i, values=curves[i][-1][1])
-                log(f"trial {trials[i].number}: coverage {curves[i][-1][1]:.3f}")
-        return set(finished)
+    for n in program.trainer.chunk_sizes():
+        if stop.is_set():
+            return
+        state, summary = program.chunk(state, hp, n)
+        summary = jax.device_get(summary)
+        step += n * config.num_envs
+        coverage = np.asarray(summary["coverage"]).reshape(len(alive), seeds)
+        leaving = []
+        for row, i in enumerate(alive):
+            runs = slice(row * seeds, (row + 1) * seeds)
+            bad = divergence({"first_nonfinite": {
+                name: np.atleast_1d(v)[runs]
+                for name, v in summary["first_nonfinite"].items()}})
+            value = float(coverage[row].mean())
+            curves[i].append([step, value])
+            if bad is not None:
+                trials[i].set_user_attr("diverged", bad.replace(" of run ", " of seed "))
+                end(i, state=TrialState.FAIL)
+                log(f"trial {trials[i].number}: non-finite {bad}; failed")
+                leaving.append(row)
+                continue
+            trials[i].report(value, step)
+            if step < config.steps and trials[i].should_prune():
+                end(i, state=TrialState.PRUNED)
+                log(f"trial {trials[i].number}: pruned at env step {step} "
+                    f"(coverage {value:.3f})")
+                leaving.append(row)
+        if leaving:
+            keep_rows = [r for r in range(len(alive)) if r not in leaving]
+            if not keep_rows:
+                return
+            keep = np.concatenate([np.arange(r * seeds, (r + 1) * seeds) for r in keep_rows])
+            total = len(alive) * seeds
+            alive = [alive[r] for r in keep_rows]
+            state, hp = take_runs(state, total, keep), take_runs(hp, total, keep)
+    for i in alive:
+        end(i, values=curves[i][-1][1])
+        log(f"trial {trials[i].number}: coverage {curves[i][-1][1]:.3f}")
+
+
+def check_base(base: TrainConfig, trials: int, batch: int, space: str) -> None:
+    """Refuse a sweep that cannot run (ConfigError)."""
+    if base.vary:
+        raise ConfigError("a sweep chooses the hyperparameters itself: drop vary")
+    if trials < 1 or batch < 1:
+        raise ConfigError(f"trials and batch must be >= 1, got {trials} and {batch}")
+    search_space(base, space)
 
 
 def sweep(base: TrainConfig, study, trials: int, batch: int = 4, space: str = "paper",
           log: Callable[[str], None] = print, stop: threading.Event | None = None) -> int:
     """Ask and train trials `batch` at a time until the study holds `trials` complete or
-    pruned ones (or `stop` is set; the interrupted trials are queued again). Returns
-    the number of trials this call finished."""
+    pruned ones (or `stop` is set; the interrupted trials are queued again with their
+    values). Returns the number of trials this call finished."""
     from optuna.trial import TrialState
 
-    if base.vary:
-        raise ConfigError("a sweep chooses the hyperparameters itself: drop vary")
-    if trials < 1 or batch < 1:
-        raise ConfigError(f"trials and batch must be >= 1, got {trials} and {batch}")
+    check_base(base, trials, batch, space)
     stop = stop or threading.Event()
     params = search_space(base, space)
-    retried = retry_abandoned(study)
-    if retried:
-        log(f"{retried} abandoned trial(s) queued again")
-    done_before = finished_trials(study)
+    programs: dict[str, Program] = {}
+    counted = 0
     while not stop.is_set():
+        retried = retry_abandoned(study)
+        if retried:
+            log(f"{retried} abandoned trial(s) queued again")
         running = len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
         wanted = min(batch, trials - finished_trials(study) - running)
         if wanted <= 0:
             break
-        asked = [study.ask() for _ in range(wanted)]
-        groups: dict[str, list] = {}
-        for trial in asked:
-            values = {p.name: p.suggest(trial) for p in params}
-            try:
-                config = trial_config(base, values)
-            except ConfigError as error:  # a combination the bounds allow but cannot run
-                trial.set_user_attr("invalid", str(error))
-                study.tell(trial, state=TrialState.FAIL)
-                log(f"trial {trial.number}: {error}; failed")
-                continue
-            groups.setdefault(shape_key(config), []).append((trial, config))
-        for members in groups.values():
-            ours, configs = zip(*members, strict=True)
-            told: set[int] = set()
-            try:
-                if not stop.is_set():
-                    log(f"training trial(s) {', '.join(str(t.number) for t in ours)} as "
-                        f"one batch of {len(ours) * base.seeds} run(s)")
-                    told = train_group(study, list(ours), list(configs), log, stop)
-            finally:  # trials stopped before their end are queued again
-                _requeue(study, [t for t in ours if t.number not in told])
-    return finished_trials(study) - done_before
-
-
-def _requeue(study, trials: list) -> None:
-    """Fail the running `trials` (stopped before their end) and queue their values again."""
-    from optuna.trial import TrialState
-
-    for trial in trials:
-        study.tell(trial, state=TrialState.FAIL)
-        study.enqueue_trial(trial.params, user_attrs={"retry_of": trial.number})
+        with AskedTrials(study, [study.ask() for _ in range(wanted)]) as asked:
+            groups: dict[str, list] = {}
+            for trial in asked.trials:
+                try:  # a combination the bounds allow but this config cannot run
+                    config = trial_config(base, {p.name: p.suggest(trial) for p in params})
+                    key = shape_key(config)
+                    if key not in programs:
+                        programs[key] = Program.build(config)
+                except ConfigError as error:
+                    trial.set_user_attr("invalid", str(error))
+                    asked.tell(trial, state=TrialState.FAIL)
+                    log(f"trial {trial.number}: {error}; failed")
+                    continue
+                groups.setdefault(key, []).append((trial, config))
+            for key, members in groups.items():
+                if stop.is_set():
+                    break
+                ours, configs = zip(*members, strict=True)
+                log(f"training trial(s) {', '.join(str(t.number) for t in ours)} as one "
+                    f"batch of {len(ours) * base.seeds} run(s)")
+                train_group(asked, programs[key], list(ours), list(configs), log, stop)
+        counted += asked.counted
+    return counted
 
 
 def best_overrides(study) -> list[str]:

@@ -3,8 +3,10 @@
 import json
 import threading
 import time
+import types
 
 import jax
+import numpy as np
 import optuna
 import pytest
 from optuna.trial import TrialState
@@ -84,23 +86,59 @@ def test_abandoned_trials_are_retried_once_their_heartbeat_is_stale(base, tmp_pa
     assert retry.user_attrs["retry_of"] == dead.number
 
 
-class PruneFirst(optuna.pruners.BasePruner):
-    """Prunes trial 0 at its first report, nothing else."""
+class PruneNumber(optuna.pruners.BasePruner):
+    """Prunes trial `number` at its first report, nothing else."""
+
+    def __init__(self, number):
+        self.number = number
 
     def prune(self, study, trial):
-        return trial.number == 0
+        return trial.number == self.number
 
 
-def test_pruned_trial_leaves_the_batch_and_the_rest_trains_on(base, tmp_path):
-    study = optuna.create_study(storage=storage_url(tmp_path), direction="maximize",
-                                pruner=PruneFirst())
-    lines = []
-    sweep.sweep(base, study, trials=2, batch=2, space="traced", log=lines.append)
-    first, second = study.get_trials()
-    assert first.state == TrialState.PRUNED and list(first.intermediate_values) == [400]
-    assert second.state == TrialState.COMPLETE
-    assert list(second.intermediate_values) == [400, 800]
-    assert "trial 0: pruned at env step 400" in " ".join(lines)
+def fake_program(diverging_run=None):
+    """A stand-in training program whose coverage of each run is its SAC learning rate x
+    1000 (so a curve tells which trial's runs it came from); `diverging_run` turns
+    non-finite in the first chunk."""
+
+    def chunk(state, hp, n):
+        runs = state["runs"]
+        bad = np.zeros(len(runs), int)
+        if diverging_run is not None and state["chunks"] == 0:
+            bad[list(runs).index(diverging_run)] = 7
+        summary = {"coverage": np.asarray(hp["sac"]["learning_rate"]) * 1000,
+                   "first_nonfinite": {"sac actor_loss": bad}}
+        return {"runs": runs, "chunks": state["chunks"] + 1}, summary
+
+    return sweep.Program(trainer=types.SimpleNamespace(chunk_sizes=lambda: [200] * 4),
+                         init=lambda keys, hp: {"runs": np.arange(len(keys)), "chunks": 0},
+                         chunk=chunk)
+
+
+@pytest.mark.parametrize("pruned, diverging_run", [(1, None), (None, 0), (2, 3)])
+def test_batch_compaction_keeps_each_trial_on_its_own_runs(base, pruned, diverging_run):
+    """Trials leave a batch (pruned, or a run non-finite); each remaining trial's
+    reports still come from its own runs (2 seeds each)."""
+    import dataclasses
+
+    config = dataclasses.replace(base, steps=800)
+    study = optuna.create_study(direction="maximize", pruner=PruneNumber(pruned))
+    rates = [1e-4, 2e-4, 3e-4]
+    configs = [sweep.trial_config(config, {"sac.learning_rate": r}) for r in rates]
+    with sweep.AskedTrials(study, [study.ask() for _ in rates]) as asked:
+        sweep.train_group(asked, fake_program(diverging_run), asked.trials, configs,
+                          lambda _: None, threading.Event())
+    gone = {pruned, None if diverging_run is None else diverging_run // 2} - {None}
+    for trial, rate in zip(study.get_trials(), rates, strict=True):
+        own = pytest.approx(rate * 1000, rel=1e-5)
+        if trial.number in gone:
+            assert trial.state in (TrialState.PRUNED, TrialState.FAIL)
+            assert [v for _, v in trial.user_attrs["coverage"]] == [own]
+        else:
+            assert trial.state == TrialState.COMPLETE and trial.value == own
+            assert list(trial.intermediate_values.values()) == [own] * 4
+    if diverging_run is not None:
+        assert "of seed" in study.get_trials()[diverging_run // 2].user_attrs["diverged"]
 
 
 def test_diverged_trial_fails_and_leaves_the_batch(base, tmp_path):
@@ -108,11 +146,12 @@ def test_diverged_trial_fails_and_leaves_the_batch(base, tmp_path):
     study.enqueue_trial({"sac.learning_rate": 1e30})  # outside the bounds, as asked
     study.enqueue_trial({"sac.learning_rate": 1e-3})
     with pytest.warns(UserWarning, match="out of range"):
-        sweep.sweep(base, study, trials=1, batch=2, space="traced", log=lambda _: None)
-    diverged, sound = study.get_trials()
+        sweep.sweep(base, study, trials=2, batch=2, space="traced", log=lambda _: None)
+    diverged, sound, third = study.get_trials()  # a failure does not count: a third ran
     assert diverged.state == TrialState.FAIL
     assert diverged.user_attrs["diverged"].startswith("sac ")
-    assert sound.state == TrialState.COMPLETE and len(sound.user_attrs["coverage"]) == 2
+    assert sound.state == third.state == TrialState.COMPLETE
+    assert len(sound.user_attrs["coverage"]) == 2
 
 
 def test_a_batch_of_trials_is_laid_out_like_vary(base, tiny_overrides):
