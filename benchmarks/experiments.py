@@ -163,8 +163,8 @@ def first_reach(steps: np.ndarray, coverage: np.ndarray, level: float) -> list:
 
 
 def summarise(folder: Path) -> dict:
-    """One report row of a run folder: final coverage per seed and its statistics, the
-    first step each seed reached 0.9, wall time and device."""
+    """One report row of a run folder: final coverage per seed and its statistics, each
+    seed's best evaluation, the first step each seed reached 0.9, wall time and device."""
     from pcljax import plots
 
     steps, coverage = plots.coverage_curves(folder)
@@ -172,6 +172,7 @@ def summarise(folder: Path) -> dict:
     record = json.loads((folder / RECORD).read_text()) if (folder / RECORD).exists() else {}
     reach = first_reach(steps, coverage, 0.9)
     return {"final": final.round(3).tolist(), "mean": float(final.mean()),
+            "best": coverage.max(axis=0).round(3).tolist(),
             "std": float(final.std()), "steps": int(steps[-1]), "reach_0.9": reach,
             "wall_s": record.get("wall_s"), "device": record.get("machine", {}).get("device")}
 
@@ -189,8 +190,9 @@ def report(out: Path, figures: Path | None) -> str:
             continue
         lines += [f"### Setting: {setting}", "",
                   "| task | experiment | paper | ours: final coverage per seed | mean +- sd "
-                  "| first step >= 0.9 per seed | steps | wall s | device |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                  "| best evaluation per seed | first step >= 0.9 per seed | steps | wall s "
+                  "| device |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for name, folder in folders.items():
             row = summarise(folder)
             reach = " / ".join("-" if s is None else f"{s // 1000}k" for s in row["reach_0.9"])
@@ -198,7 +200,8 @@ def report(out: Path, figures: Path | None) -> str:
             lines.append(
                 f"| {EXPERIMENTS[name]} | {name} | {PAPER[name]} | "
                 f"{' / '.join(f'{c:.2f}' for c in row['final'])} | {row['mean']:.3f} +- "
-                f"{row['std']:.3f} | {reach} | {row['steps'] // 1000}k | {wall} | "
+                f"{row['std']:.3f} | {' / '.join(f'{c:.2f}' for c in row['best'])} | "
+                f"{reach} | {row['steps'] // 1000}k | {wall} | "
                 f"{row['device'] or ''} |")
         lines.append("")
         if figures is not None:

@@ -36,7 +36,7 @@ from pcljax.config import (
     to_dict,
     validate,
 )
-from pcljax.trainer import Trainer, make_train, run_keys
+from pcljax.trainer import Trainer, make_train, run_keys, shard_runs
 
 #: seconds between a running trial's heartbeats, and the age at which a running trial
 #: counts as abandoned (its process died) and is retried
@@ -291,9 +291,10 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
                 configs: list[TrainConfig], log: Callable[[str], None],
                 stop: threading.Event) -> None:
     """Train trials that share `program` as one vmapped batch (each with the base
-    config's seeds), report coverage after every evaluation and tell each trial's end:
-    pruned, failed (non-finite) or its final coverage. Trials still running when `stop`
-    ends the batch early are left untold."""
+    config's seeds; the runs split over the local devices as `train` splits seeds),
+    report coverage after every evaluation and tell each trial's end: pruned, failed
+    (non-finite) or its final coverage. Trials still running when `stop` ends the batch
+    early are left untold."""
     from optuna.trial import TrialState
 
     from pcljax.runner import divergence
@@ -301,7 +302,8 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
     config = configs[0]
     seeds = config.seeds
     keys, hp = batch_inputs(configs)
-    state = program.init(keys, hp)
+    runs = len(configs) * seeds
+    state = program.init(shard_runs(keys, runs), shard_runs(hp, runs))
     alive = list(range(len(trials)))  # trial indices still in the batch, in run order
     curves: dict[int, list] = {i: [] for i in alive}
     step = 0
@@ -342,9 +344,10 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
             if not keep_rows:
                 return
             keep = np.concatenate([np.arange(r * seeds, (r + 1) * seeds) for r in keep_rows])
-            total = len(alive) * seeds
             alive = [alive[r] for r in keep_rows]
-            state, hp = take_runs(state, total, keep), take_runs(hp, total, keep)
+            state = shard_runs(take_runs(state, runs, keep), len(keep))
+            hp = shard_runs(take_runs(hp, runs, keep), len(keep))
+            runs = len(keep)
     for i in alive:
         end(i, values=curves[i][-1][1])
         log(f"trial {trials[i].number}: coverage {curves[i][-1][1]:.3f}")

@@ -36,3 +36,40 @@ def test_two_devices_match_one(tiny_overrides):
     assert one["devices"] == 1 and two["devices"] == 2
     np.testing.assert_allclose(two["critic_loss"], one["critic_loss"], rtol=1e-4, atol=1e-6)
     np.testing.assert_array_equal(two["coverage"], one["coverage"])
+
+
+SWEEP_SCRIPT = """
+import json, sys
+import jax, optuna
+from pcljax import sweep
+from pcljax.config import resolve
+base = resolve(overrides=json.loads(sys.argv[1]), steps=800, seeds=1)
+devices = []
+build = sweep.Program.build
+def recording(config):
+    program = build(config)
+    def chunk(state, hp, n):
+        devices.append(len(jax.tree.leaves(state.runs.sac)[0].sharding.device_set))
+        return program.chunk(state, hp, n)
+    return sweep.Program(program.trainer, program.init, chunk)
+sweep.Program.build = recording
+study = optuna.create_study(direction="maximize")
+for rate in (3e-4, 1e-3):
+    study.enqueue_trial({"sac.learning_rate": rate})
+sweep.sweep(base, study, trials=2, batch=2, space="traced", log=lambda _: None)
+print(json.dumps({"devices": devices,
+                  "coverage": [t.user_attrs["coverage"] for t in study.get_trials()]}))
+"""
+
+
+def test_a_sweep_batch_is_split_over_the_devices(tiny_overrides):
+    """2 trials x 1 seed on 2 devices: one run per device, the single-device results."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    result = subprocess.run([sys.executable, "-c", SWEEP_SCRIPT, json.dumps(tiny_overrides)],
+                            env=env, capture_output=True, text=True, check=True)
+    two = json.loads(result.stdout.strip().splitlines()[-1])
+    one = json.loads(subprocess.run(
+        [sys.executable, "-c", SWEEP_SCRIPT, json.dumps(tiny_overrides)], capture_output=True,
+        text=True, check=True).stdout.strip().splitlines()[-1])
+    assert two["devices"] == [2, 2] and one["devices"] == [1, 1]
+    assert two["coverage"] == one["coverage"]
