@@ -321,9 +321,9 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
         coverage = np.asarray(summary["coverage"]).reshape(len(alive), seeds)
         leaving = []
         for row, i in enumerate(alive):
-            runs = slice(row * seeds, (row + 1) * seeds)
+            own = slice(row * seeds, (row + 1) * seeds)
             bad = divergence({"first_nonfinite": {
-                name: np.atleast_1d(v)[runs]
+                name: np.atleast_1d(v)[own]
                 for name, v in summary["first_nonfinite"].items()}})
             value = float(coverage[row].mean())
             curves[i].append([step, value])
