@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -90,25 +88,11 @@ def experiment_config(name: str, setting: str, seeds: int, steps: int | None = N
     return validate(from_dict(data))
 
 
-def machine() -> dict:
-    """The hardware and software an experiment ran on."""
-    import jax
-
-    device = jax.devices()[0]
-    cpu = platform.processor() or platform.machine()
-    if os.path.exists("/proc/cpuinfo"):
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        cpu = names[0] if names else cpu
-    return {"device": device.device_kind, "platform": device.platform,
-            "devices": len(jax.local_devices()), "cpu": cpu, "cores": os.cpu_count(),
-            "jax": jax.__version__}
-
-
 def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int,
                     steps: int | None) -> None:
     """Train each (setting, experiment) into OUT/<setting>/<name>, skipping complete
     folders and resuming ones with a checkpoint."""
+    from benchmarks.measure import machine
     from pcljax import io, runner
 
     for setting in settings:
@@ -134,7 +118,8 @@ def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int
                        "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M")}
             io.write_atomic(record_file, json.dumps(summary, indent=2) + "\n")
             final = np.round(records[-1]["coverage"], 3).tolist()
-            print(f"{setting}/{name}: final coverage {final} in {wall:.0f} s", flush=True)
+            print(f"{setting}/{name}: coverage {final} at env step {records[-1]['step']}, "
+                  f"{wall:.0f} s", flush=True)
 
 
 def run_parallel(args: argparse.Namespace) -> None:

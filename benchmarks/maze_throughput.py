@@ -22,6 +22,7 @@ import jax
 import mujoco
 import numpy as np
 
+from benchmarks.measure import cpu_name
 from envs.maze_layouts import LAYOUTS
 from envs.point_maze import VELOCITY_LIMIT, PointMaze
 
@@ -72,11 +73,7 @@ def native_throughput(env: PointMaze, steps: int, repeats: int) -> float:
 
 def machine_info() -> str:
     """One line: CPU, cores, OS and library versions."""
-    cpu = platform.processor() or "unknown CPU"
-    if os.path.exists("/proc/cpuinfo"):
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        cpu = names[0] if names else cpu
+    cpu = cpu_name()
     return (
         f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
         f"python {platform.python_version()}, jax {jax.__version__} "

@@ -11,6 +11,8 @@ the matmul ceiling.
 from __future__ import annotations
 
 import math
+import os
+import platform
 import time
 from collections.abc import Callable
 
@@ -29,6 +31,24 @@ SAC_SETTINGS = {
 #: timing overrides: learning from the first step a batch can be drawn
 MEASURE = ["sac.warmup_steps=0", "pcl.warmup_episodes=0"]
 
+
+
+def cpu_name() -> str:
+    """The CPU's model name (from /proc/cpuinfo where there is one)."""
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        if names:
+            return names[0]
+    return platform.processor() or platform.machine()
+
+
+def machine() -> dict:
+    """The hardware and software a measurement ran on."""
+    device = jax.devices()[0]
+    return {"platform": device.platform, "device": device.device_kind,
+            "devices": len(jax.local_devices()), "cpu": cpu_name(), "cores": os.cpu_count(),
+            "jax": jax.__version__}
 
 
 def overrides(name: str) -> list[str]:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -83,11 +82,8 @@ def main() -> None:
 
     scale = 0.25 if args.quick else 1.0
     device = jax.devices()[0]
-    machine = {"platform": device.platform, "device": device.device_kind,
-               "devices": len(jax.local_devices()), "cpu": platform.processor()
-               or platform.machine(), "cores": os.cpu_count(), "jax": jax.__version__,
-               "xla_flags": os.environ.get("XLA_FLAGS", ""), "quick": args.quick,
-               "date": time.strftime("%Y-%m-%d %H:%M")}
+    machine = {**measure.machine(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+               "quick": args.quick, "date": time.strftime("%Y-%m-%d %H:%M")}
     out = args.out or Path("benchmarks/results") / (
         f"{device.platform}-{time.strftime('%Y%m%d-%H%M%S')}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
