@@ -7,8 +7,8 @@ and report final coverage beside the paper's numbers.
     python -m benchmarks.experiments report experiments --out docs
 
 Settings:
-  paper     the packaged config as it is: the hyperparameters of the paper's best trial
-            (exp_1 of its appendix table)
+  paper     the packaged config as it is: the hyperparameters of exp_1 of the paper's
+            appendix table (the first of its three best runs)
   defaults  only what defines the experiment (env, curriculum, strategy, adaptive
             quantiles, steps) taken from the packaged config; every hyperparameter at
             pcljax's default
@@ -48,11 +48,11 @@ SETTINGS = ("paper", "defaults")
 #: fields a "defaults" experiment keeps from its packaged config (dotted names)
 DEFINING = ("env", "env_options", "curriculum", "steps", "pcl.strategy",
             "pcl.adaptive_quantiles")
-#: the paper's reported final coverage at 150k steps, per experiment: its three best tuned
-#: trials (exp_1..exp_3) where it lists them, else the single number it gives
+#: the paper's reported coverage at 150k steps, per experiment: its three best runs of
+#: the tuning (exp_1..exp_3) where it lists them, else the single number it gives
 PAPER = {
-    "dc_motor-uniform": "0.9 (all three trials reach it)",
-    "dc_motor-pcl": "0.9 (all three trials, earlier than uniform)",
+    "dc_motor-uniform": "reaches 0.9",
+    "dc_motor-pcl": "0.9 on all three runs, non-zero before 90k",
     "bidirectional-uniform": "0.5 / 0.25 / 0.25",
     "bidirectional-pcl": "1.0 / 0.5 / 0.5",
     "square21-uniform": "0.188",
