@@ -4,7 +4,7 @@ and report final coverage beside the paper's numbers.
     python -m benchmarks.experiments run --out experiments            # all, 150k steps
     python -m benchmarks.experiments run --out experiments --only dc_motor-pcl \\
         --settings defaults --seeds 5
-    python -m benchmarks.experiments report experiments --out docs
+    python -m benchmarks.experiments report experiments --figures docs/figures
 
 Settings:
   paper     the packaged config as it is: the hyperparameters of exp_1 of the paper's
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -124,19 +125,30 @@ def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int
 
 def run_parallel(args: argparse.Namespace) -> None:
     """`run` with one child process per (setting, experiment), each logging to
-    OUT/<setting>/<name>.log; fails if any child failed."""
+    OUT/<setting>/<name>.log; fails if any child failed. A SIGTERM is passed on to
+    every child, so each checkpoints after its current chunk and stops."""
     children = []
-    for setting in args.settings:
-        for name in args.only:
-            command = [sys.executable, "-m", "benchmarks.experiments", "run", "--out",
-                       str(args.out), "--only", name, "--settings", setting, "--seeds",
-                       str(args.seeds), *(["--steps", str(args.steps)] if args.steps else [])]
-            log = args.out / setting / f"{name}.log"
-            log.parent.mkdir(parents=True, exist_ok=True)
-            with open(log, "w") as handle:
-                children.append((f"{setting}/{name}", subprocess.Popen(
-                    command, stdout=handle, stderr=subprocess.STDOUT)))
-    failed = [label for label, child in children if child.wait() != 0]
+
+    def forward(signum: int, frame) -> None:
+        for _, child in children:
+            child.send_signal(signum)
+
+    previous = signal.signal(signal.SIGTERM, forward)
+    try:
+        for setting in args.settings:
+            for name in args.only:
+                command = [sys.executable, "-m", "benchmarks.experiments", "run", "--out",
+                           str(args.out), "--only", name, "--settings", setting, "--seeds",
+                           str(args.seeds),
+                           *(["--steps", str(args.steps)] if args.steps else [])]
+                log = args.out / setting / f"{name}.log"
+                log.parent.mkdir(parents=True, exist_ok=True)
+                with open(log, "w") as handle:
+                    children.append((f"{setting}/{name}", subprocess.Popen(
+                        command, stdout=handle, stderr=subprocess.STDOUT)))
+        failed = [label for label, child in children if child.wait() != 0]
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if failed:
         raise SystemExit(f"failed: {', '.join(failed)} (see their .log files)")
 

@@ -7,8 +7,8 @@ batch; a trial that changes a shape (layer widths, mixtures, batch sizes, ...) g
 program of its own. After every evaluation each trial reports its coverage, and the
 pruner stops hopeless ones: their runs leave the batch, which goes on without them.
 
-The study lives in an Optuna storage (an RDB URL such as `sqlite:///sweep.db`, the
-default, or `journal:PATH`, a journal file), so several processes or machines can work
+The study lives in an Optuna storage (an RDB URL such as `sqlite:///pcljax-sweep.db`, the
+CLI's default, or `journal:PATH`, a journal file), so several processes or machines can work
 on one study and a stopped sweep continues where it was. A trial that was running when
 its process died is queued again (by any worker, before it asks for more trials) once
 its heartbeat is `STALE_SECONDS` old.
@@ -364,9 +364,10 @@ def check_base(base: TrainConfig, trials: int, batch: int, space: str) -> None:
 
 def sweep(base: TrainConfig, study, trials: int, batch: int = 4, space: str = "paper",
           log: Callable[[str], None] = print, stop: threading.Event | None = None) -> int:
-    """Ask and train trials `batch` at a time until the study holds `trials` complete or
-    pruned ones (or `stop` is set; the interrupted trials are queued again with their
-    values). Returns the number of trials this call finished."""
+    """Ask and train trials `batch` at a time until the study's finished (complete or
+    pruned) trials plus those running in other workers reach `trials` (or `stop` is set;
+    the interrupted trials are queued again with their values). Returns the number of
+    trials this call finished."""
     from optuna.trial import TrialState
 
     check_base(base, trials, batch, space)

@@ -1,0 +1,71 @@
+"""The paper-experiment runner (benchmarks/experiments.py): what each setting keeps of a
+packaged config, the first-reach statistic, and SIGTERM reaching every child."""
+
+import argparse
+import os
+import signal
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import experiments
+from pcljax.config import TrainConfig
+
+CONFIGS = Path(__file__).parent.parent / "pcljax" / "configs"
+
+
+def test_the_paper_setting_keeps_the_packaged_hyperparameters_and_defaults_drops_them():
+    name = "square21-pcl-weighted-adaptive"
+    packaged = tomllib.loads((CONFIGS / f"{name}.toml").read_text())
+    paper = experiments.experiment_config(name, "paper", seeds=2)
+    defaults = experiments.experiment_config(name, "defaults", seeds=2, steps=1000)
+    default = TrainConfig()
+    assert list(paper.sac.hidden) == packaged["sac"]["hidden"]
+    assert paper.pcl.mdn.optimizer == packaged["pcl"]["mdn"]["optimizer"]
+    assert tuple(defaults.sac.hidden) == tuple(default.sac.hidden)
+    assert defaults.sac.batch_size == default.sac.batch_size
+    assert defaults.pcl.mdn.optimizer == default.pcl.mdn.optimizer
+    for config in (paper, defaults):  # what defines the experiment stays
+        assert config.env == packaged["env"] and config.curriculum == "pcl"
+        assert config.pcl.strategy == "weighted" and config.pcl.adaptive_quantiles
+        assert config.seeds == 2
+    assert paper.steps == packaged["steps"] and defaults.steps == 1000
+    with pytest.raises(ValueError, match="unknown setting"):
+        experiments.experiment_config(name, "tuned", seeds=1)
+
+
+def test_first_reach_is_the_first_evaluation_at_the_level_per_seed():
+    steps = np.array([5000, 10000, 15000])
+    coverage = np.array([[0.1, 0.9, 0.0], [0.95, 0.2, 0.0], [0.3, 1.0, 0.89]])
+    assert experiments.first_reach(steps, coverage, 0.9) == [10000, 5000, None]
+
+
+class FakeChild:
+    """A stand-in for a child process: records signals; the first wait raises SIGTERM
+    in this process, as `kill PARENT` would."""
+
+    def __init__(self, *args, **kwargs):
+        self.signals = []
+        FakeChild.made.append(self)
+
+    def send_signal(self, signum):
+        self.signals.append(signum)
+
+    def wait(self):
+        if not any(child.signals for child in FakeChild.made):
+            os.kill(os.getpid(), signal.SIGTERM)
+        return 0
+
+
+def test_run_parallel_passes_sigterm_on_to_every_child(tmp_path, monkeypatch):
+    FakeChild.made = []
+    monkeypatch.setattr(experiments.subprocess, "Popen", FakeChild)
+    before = signal.getsignal(signal.SIGTERM)
+    args = argparse.Namespace(out=tmp_path, settings=["defaults"], seeds=1, steps=1000,
+                              only=["dc_motor-uniform", "dc_motor-pcl"])
+    experiments.run_parallel(args)
+    assert [child.signals for child in FakeChild.made] == [[signal.SIGTERM]] * 2
+    assert (tmp_path / "defaults" / "dc_motor-pcl.log").exists()
+    assert signal.getsignal(signal.SIGTERM) is before
