@@ -305,13 +305,18 @@ def test_success_terminates_and_time_limit_truncates(u_maze):
 
 # --------------------------------------------------------------------- physics
 def test_mjx_matches_native_mujoco(u_maze, medium_maze):
-    """Same MJCF, same actions: MJX (float32) vs mujoco.mj_step (float64)."""
+    """Same MJCF, same actions: MJX (float32, the env's 2 solver iterations) vs
+    mujoco.mj_step (float64) with its solver run to convergence. (Native MuJoCo 4.1.0
+    itself, cut to 2 iterations, strays up to 1.3 m from its converged result, which
+    4.0.1 at 2 iterations and our MJX both match.)"""
     rng = np.random.default_rng(0)
     for env, rollout in (u_maze, medium_maze):
         starts = np.concatenate([[env.reset_centres[0]], starts_of(env, 7, 5)])
         actions = np.concatenate([scripted_actions()[None], random_actions(rng, 7)])
         mjx_xy = roll(env, rollout, starts, actions)
-        native_xy = native_rollout(env.mj_model, starts, actions)
+        converged = mujoco.MjModel.from_xml_string(env.xml)
+        converged.opt.iterations, converged.opt.ls_iterations = 100, 50
+        native_xy = native_rollout(converged, starts, actions)
         err = np.abs(mjx_xy - native_xy).max(axis=(1, 2))
         print(env.maze_name, "native: max |dx| per rollout", np.round(err, 6))
         # measured: scripted 3e-6 m (U), 1.1e-4 m (medium); random: median ~5e-5 m,
