@@ -91,15 +91,23 @@ def test_sequential_updates_only_for_large_networks_on_one_cpu():
 
 def test_sequential_updates_match_vmapped(trained, tiny_config):
     """Updating runs one after another (the CPU path for large networks) computes what
-    the vmapped updates compute."""
-    config = dataclasses.replace(tiny_config, run_updates="sequential")
-    trainer = make_train(config)
-    assert trainer.sequential_updates and not trained[0].sequential_updates
-    keys = jax.vmap(jax.random.key)(jnp.array([0, 1, 0]))
-    _, metrics = jax.jit(trainer.train)(keys, stack_hyperparameters(config))
-    _, _, vmapped = trained
-    np.testing.assert_allclose(metrics["critic_loss"], vmapped["critic_loss"], rtol=1e-4)
-    np.testing.assert_array_equal(metrics["coverage"], vmapped["coverage"])
+    the vmapped updates compute, each run with its own hyperparameters. One call's
+    updates from the trained state are compared, not whole runs: over 600 updates the
+    rounding of batched vs plain matmuls grew to 1.9e-3 relative on one CI machine."""
+    vmapped_trainer, state, _ = trained
+    sequential_trainer = make_train(dataclasses.replace(tiny_config, run_updates="sequential"))
+    assert sequential_trainer.updates_sequentially(3)
+    assert not vmapped_trainer.updates_sequentially(3)
+    hp = stack_hyperparameters(tiny_config)
+    # runs 0 and 2 hold the same state: a learning rate of their own tells them apart
+    hp["sac"]["learning_rate"] = jnp.array([1e-3, 1e-3, 4e-3])
+    keys = jax.vmap(jax.random.key)(jnp.array([5, 6, 5]))
+    sequential = jax.jit(sequential_trainer._train_all_sac)(state.runs, keys, hp)
+    vmapped = jax.jit(vmapped_trainer._train_all_sac)(state.runs, keys, hp)
+    for got, want in zip(jax.tree.leaves(sequential), jax.tree.leaves(vmapped), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    moved = jax.tree.leaves(vmapped[0].critic_params)[0]
+    assert np.max(np.abs(moved[2] - moved[0])) > 1e-4  # the learning rate reached run 2
 
 
 def test_metrics_are_finite_and_counted(trained):
