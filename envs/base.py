@@ -11,6 +11,11 @@ task follows the same rules.
 The goal lives in `state.info["goal"]`, never inside `state.obs`: an agent sees
 `concat(obs, goal)`, and a curriculum can replace the goal of a fresh state with
 `set_goal` after looking at its first observation.
+
+Rewards (`reward`): "hold" pays `sparse_reward` on the step that completes the success
+hold (the default); "per_step" pays it on every step within tolerance (the paper's eq. 2);
+"dense" is the task's own shaped reward (where it defines one, `dense_reward`). The
+episode ends on success under every reward.
 """
 
 from __future__ import annotations
@@ -41,8 +46,8 @@ class GoalEnv(Env, abc.ABC):
     (float32 0/1 flags of the step that produced the state).
     """
 
-    #: consecutive within-tolerance steps that count as success (1: reach once)
-    success_hold: int = 1
+    #: reward modes every task has; a task with a `dense_reward` adds "dense"
+    REWARDS = ("hold", "per_step")
 
     def __init__(
         self,
@@ -51,7 +56,13 @@ class GoalEnv(Env, abc.ABC):
         success_tolerance: float,
         episode_length: int,
         eval_attempts: int = 4,
+        success_hold: int = 1,
+        reward: str = "hold",
+        sparse_reward: float = 1.0,
     ):
+        """`success_hold`: consecutive within-tolerance steps that count as success (1:
+        reach once); `reward`: see the module docstring; `sparse_reward`: what the
+        "hold" and "per_step" rewards pay."""
         goal_low = np.asarray(goal_low, np.float32)
         goal_high = np.asarray(goal_high, np.float32)
         if goal_low.shape != goal_high.shape or goal_low.ndim != 1:
@@ -60,11 +71,18 @@ class GoalEnv(Env, abc.ABC):
             raise ValueError("goal_low must be below goal_high in every dimension")
         if not success_tolerance > 0:
             raise ValueError(f"success_tolerance must be > 0, got {success_tolerance}")
-        if episode_length < self.success_hold:
+        if success_hold < 1:
+            raise ValueError(f"success_hold must be >= 1, got {success_hold}")
+        if episode_length < success_hold:
             raise ValueError(
                 f"episode_length ({episode_length}) is shorter than the success hold "
-                f"({self.success_hold} steps): no episode could ever succeed"
+                f"({success_hold} steps): no episode could ever succeed"
             )
+        if reward not in self.REWARDS:
+            raise ValueError(f"unknown reward {reward!r} for {type(self).__name__}; choose "
+                             f"one of {', '.join(self.REWARDS)}")
+        if not (np.isfinite(sparse_reward) and sparse_reward > 0):
+            raise ValueError(f"sparse_reward must be a finite number > 0, got {sparse_reward}")
         if eval_attempts < 1:
             raise ValueError(f"eval_attempts must be >= 1, got {eval_attempts}")
         self.goal_low = goal_low
@@ -72,6 +90,9 @@ class GoalEnv(Env, abc.ABC):
         self.success_tolerance = float(success_tolerance)
         self.episode_length = int(episode_length)
         self.eval_attempts = int(eval_attempts)
+        self.success_hold = int(success_hold)
+        self.reward_type = reward
+        self.sparse_reward = float(sparse_reward)
 
     # ----------------------------------------------------------------- physics hooks
     @abc.abstractmethod
@@ -107,6 +128,11 @@ class GoalEnv(Env, abc.ABC):
             rng, (self.goal_size,), minval=self.goal_low, maxval=self.goal_high
         )
 
+    def sample_goal_for(self, rng: jax.Array, obs0: jax.Array) -> jax.Array:
+        """A baseline goal for an episode whose first observation is `obs0` (a task whose
+        goals must keep away from the start overrides this)."""
+        return self.sample_goal(rng)
+
     def suggested_target_entropy(self) -> float:
         """Policy entropy an entropy-regularised agent (SAC) should aim for: the usual
         -|A| unless the task needs more precise actions than that allows."""
@@ -119,6 +145,20 @@ class GoalEnv(Env, abc.ABC):
         with the Euclidean distance.
         """
         return jnp.max(jnp.abs(achieved - goal), axis=-1) < self.success_tolerance
+
+    def dense_reward(self, obs: jax.Array, next_obs: jax.Array, goal: jax.Array) -> jax.Array:
+        """The task's shaped reward of a step obs -> next_obs (tasks with "dense")."""
+        raise NotImplementedError(f"{type(self).__name__} has no dense reward")
+
+    def reward(self, obs: jax.Array, next_obs: jax.Array, goal: jax.Array,
+               within: jax.Array, success: jax.Array) -> jax.Array:
+        """The reward of a step obs -> next_obs under `reward_type`; `within` / `success`:
+        whether next_obs is within tolerance / completes the hold. Also what HER
+        relabelling pays for a relabelled goal."""
+        if self.reward_type == "dense":
+            return self.dense_reward(obs, next_obs, goal)
+        paid = success if self.reward_type == "hold" else within
+        return jnp.asarray(paid, jnp.float32) * self.sparse_reward
 
     # -------------------------------------------------------------------- brax API
     def reset(self, rng: jax.Array) -> State:
@@ -147,18 +187,19 @@ class GoalEnv(Env, abc.ABC):
         return State(pipeline_state, obs, zero, zero, {}, info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One step: physics, then reward 1 on success, terminate on success,
-        truncate at `episode_length`."""
+        """One step: physics, then the reward, terminate on success, truncate at
+        `episode_length`."""
         steps = state.info["steps"] + 1
         pipeline_state, obs = self._physics_step(state.pipeline_state, action, steps)
         goal = state.info["goal"]
         within = self.goal_reached(self.achieved_goal(obs), goal)
         hold = jnp.where(within, state.info["hold"] + 1, 0)
         success = (hold >= self.success_hold).astype(jnp.float32)
+        reward = self.reward(state.obs, obs, goal, within, success)
         truncation = jnp.where(success > 0, 0.0, (steps >= self.episode_length).astype(jnp.float32))
         done = jnp.maximum(success, truncation)
         info = {**state.info, "steps": steps, "hold": hold, "success": success,
                 "truncation": truncation}
         return state.replace(
-            pipeline_state=pipeline_state, obs=obs, reward=success, done=done, info=info
+            pipeline_state=pipeline_state, obs=obs, reward=reward, done=done, info=info
         )

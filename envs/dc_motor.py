@@ -8,12 +8,31 @@ time-invariant, so one env step of `dt` seconds under a held voltage is discreti
 exponential of the augmented system. No integration error, one 2x2 matmul per step.
 
 Observation [w / w_max, i / i_max] with w_max = Kt Vmax / (Ra B + Kt Kb) (the steady
-speed at full voltage) and i_max = Vmax / Ra (the stall current). Goal: the normalised
-speed in [-1, 1]. Action in [-1, 1], scaled to [-Vmax, Vmax] volts. Success: the speed
-stays within `success_tolerance` of the goal for 10 consecutive steps.
+speed at full voltage) and i_max = Vmax / Ra (the stall current); [w / w_max] alone with
+`observe_current=False`. Goal: the normalised speed in [-1, 1]. Action in [-1, 1],
+scaled to [-Vmax, Vmax] volts. Success: the speed stays within `success_tolerance` of
+the goal for `success_hold` consecutive steps (10).
+
+`dynamics="gym_dcmotor"` replaces the exact step by the one of the authors' public
+`gym-dcmotor` 0.2 package (`gym_dcmotor/envs/dcmotor_env.py` `DCMotor.step`, solver in
+`numapp.py`), quirks included, so that their setup can be trained as they trained it:
+an adaptive Runge-Kutta-Fehlberg 4(5) solver (error tolerance 1e-4, steps of at most
+dt) whose every sub-step restarts from the state at the start of the env step (their
+loop reads `self._state` before it is updated), so an env step advances the state by
+one RK45 step of the last accepted length only, and the motor responds over tens of env
+steps instead of ~2. The solver's step size persists from one env step to the next and
+is reset to dt at reset, as theirs; it is part of the env state. For a linear ODE the
+RKF45 stages collapse to matrix polynomials of hA (the 4th-order solution is
+x + h S4(hA) f(x), the error estimate h (hA)^4 (hA / 2080 - I / 780) f(x)), which is
+how they are computed here: algebraically the same numbers without the cancellation
+that makes the stage-by-stage error estimate useless in float32. The package's success
+counter is not reset at `reset` (a success can carry into the next episode); that is
+not reproduced.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +40,10 @@ import numpy as np
 import scipy.linalg
 
 from envs.base import GoalEnv
+
+#: error tolerance of the gym-dcmotor package's RK45 (`dcmotor_env.py`, `RK45(..., 1e-4)`)
+RK45_TOLERANCE = 1e-4
+DYNAMICS = ("exact", "gym_dcmotor")
 
 
 def continuous_dynamics(
@@ -42,10 +65,51 @@ def zero_order_hold(A: np.ndarray, Bu: np.ndarray, dt: float) -> tuple[np.ndarra
     return phi[:n, :n], phi[:n, n:]
 
 
+class RK45State(NamedTuple):
+    """The gym-dcmotor motor's state: x = [i, w] and the solver's carried step size."""
+
+    x: jax.Array
+    step_size: jax.Array
+
+
+def rk45_env_step(A: jax.Array, forcing: jax.Array, x: jax.Array, step_size: jax.Array,
+                  dt: float, tolerance: float = RK45_TOLERANCE) -> tuple[jax.Array, jax.Array]:
+    """One env step of gym-dcmotor's solver loop for dx/dt = A x + forcing over `dt`.
+
+    Every try starts from `x` (the package's restart quirk); a try of length h is
+    accepted when R = |x5 - x4| / h <= tolerance, the time left shrinks by h, and h is
+    scaled by (tolerance / (2 R))^(1/4) (by 1 when R = 0) after every try. Returns the
+    last accepted try's state and the step size carried to the next env step."""
+    f0 = A @ x + forcing
+    eye = jnp.eye(x.shape[0], dtype=x.dtype)
+
+    def tries_left(carry):
+        return carry[2] > 0
+
+    def attempt(carry):
+        accepted, h, remaining = carry
+        h = jnp.minimum(jnp.minimum(h, dt), remaining)
+        Z = h * A
+        Z2 = Z @ Z
+        fourth_order = eye + Z / 2 + Z2 / 6 + Z2 @ Z / 24 + Z2 @ Z2 / 104
+        # |x5 - x4| / h with x5 - x4 = h Z^4 (Z / 2080 - I / 780) f0
+        error = jnp.linalg.norm(Z2 @ Z2 @ (Z / 2080 - eye / 780) @ f0)
+        accept = error <= tolerance
+        accepted = jnp.where(accept, x + h * fourth_order @ f0, accepted)
+        remaining = jnp.where(accept, remaining - h, remaining)
+        safe = jnp.where(error > 0, error, 1.0)
+        h = h * jnp.where(error > 0, (tolerance / (2 * safe)) ** 0.25, 1.0)
+        return accepted, h, remaining
+
+    accepted, step_size, _ = jax.lax.while_loop(
+        tries_left, attempt, (x, step_size, jnp.asarray(dt, x.dtype)))
+    return accepted, step_size
+
+
 class DCMotor(GoalEnv):
     """Goal-conditioned DC-motor speed controller (see the module docstring)."""
 
-    success_hold = 10
+    REWARDS = (*GoalEnv.REWARDS, "dense")
 
     def __init__(
         self,
@@ -62,17 +126,33 @@ class DCMotor(GoalEnv):
         success_tolerance: float = 0.001,
         start_at_rest: bool = False,
         eval_attempts: int = 4,
+        dynamics: str = "exact",
+        observe_current: bool = True,
+        success_hold: int = 10,
+        reward: str = "hold",
+        sparse_reward: float = 1.0,
     ):
+        """`dynamics`: "exact" (zero-order hold) or "gym_dcmotor" (the authors' package
+        step, see the module docstring); `reward`: "hold", "per_step" or "dense" (the
+        package's -0.1 (w - g)^2 - 0.001 (w' - w)^2 in rad/s)."""
         for name, value in dict(J=J, Ra=Ra, La=La, v_max=v_max, dt=dt).items():
             if not value > 0:
                 raise ValueError(f"DC motor parameter {name} must be > 0, got {value}")
+        if dynamics not in DYNAMICS:
+            raise ValueError(f"unknown dynamics {dynamics!r}; choose one of "
+                             f"{', '.join(DYNAMICS)}")
         super().__init__(
             goal_low=np.array([-1.0]),
             goal_high=np.array([1.0]),
             success_tolerance=success_tolerance,
             episode_length=episode_length,
             eval_attempts=eval_attempts,
+            success_hold=success_hold,
+            reward=reward,
+            sparse_reward=sparse_reward,
         )
+        self.dynamics = dynamics
+        self.observe_current = bool(observe_current)
         self.params = dict(J=J, B=B, Kb=Kb, Kt=Kt, Ra=Ra, La=La)
         self.Tl = float(Tl)
         self.v_max = float(v_max)
@@ -82,21 +162,23 @@ class DCMotor(GoalEnv):
         self.i_max = v_max / Ra
         A, Bu = continuous_dynamics(J, B, Kb, Kt, Ra, La)
         Ad, Bd = zero_order_hold(A, Bu, dt)
+        self._A, self._Bu = A, Bu
         self._Ad = jnp.asarray(Ad, jnp.float32)
         self._Bd = jnp.asarray(Bd, jnp.float32)
         self._scale = jnp.asarray([self.i_max, self.w_max], jnp.float32)
 
     @property
     def observation_size(self) -> int:
-        return 2
+        return 2 if self.observe_current else 1
 
     @property
     def action_size(self) -> int:
         return 1
 
     def _observe(self, x: jax.Array) -> jax.Array:
-        """[w / w_max, i / i_max] from the physical state x = [i, w]."""
-        return (x / self._scale)[::-1]
+        """[w / w_max, i / i_max] (or [w / w_max]) from the physical state x = [i, w]."""
+        obs = (x / self._scale.astype(x.dtype))[::-1]
+        return obs if self.observe_current else obs[:1]
 
     def steady_state_current(self, w: jax.Array) -> jax.Array:
         """The current that holds speed w constant: Kt i = B w + Tl."""
@@ -108,15 +190,29 @@ class DCMotor(GoalEnv):
         else:
             w = jax.random.uniform(rng, (), minval=-self.w_max, maxval=self.w_max)
         x = jnp.stack([self.steady_state_current(w), w]).astype(jnp.float32)
+        if self.dynamics == "gym_dcmotor":
+            # float64 where JAX has it enabled (the package's own precision, for tests)
+            x = x.astype(jnp.result_type(float))
+            return RK45State(x, jnp.asarray(self.dt, x.dtype)), self._observe(x)
         return x, self._observe(x)
 
-    def _physics_step(
-        self, x: jax.Array, action: jax.Array, steps: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
+    def _physics_step(self, state, action: jax.Array, steps: jax.Array):
         volts = jnp.clip(action[0], -1.0, 1.0) * self.v_max
-        u = jnp.stack([volts, jnp.asarray(self.Tl, jnp.float32)])
-        x = self._Ad @ x + self._Bd @ u
+        u = jnp.stack([volts, jnp.asarray(self.Tl, volts.dtype)])
+        if self.dynamics == "gym_dcmotor":
+            dtype = state.x.dtype
+            x, step_size = rk45_env_step(jnp.asarray(self._A, dtype), jnp.asarray(self._Bu, dtype)
+                                         @ u.astype(dtype), state.x, state.step_size, self.dt)
+            return RK45State(x, step_size), self._observe(x)
+        x = self._Ad @ state + self._Bd @ u
         return x, self._observe(x)
+
+    def dense_reward(self, obs: jax.Array, next_obs: jax.Array, goal: jax.Array) -> jax.Array:
+        """gym-dcmotor's dense reward, in rad/s: -0.1 (w' - g)^2 - 0.001 (w' - w)^2."""
+        w, w_next, g = obs[..., 0], next_obs[..., 0], goal[..., 0]
+        error = (w_next - g) * self.w_max
+        change = (w_next - w) * self.w_max
+        return -0.1 * error**2 - 0.001 * change**2
 
     def achieved_goal(self, obs: jax.Array) -> jax.Array:
         return obs[..., :1]

@@ -7,6 +7,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import envs
+from envs.dc_motor import continuous_dynamics
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +115,10 @@ def test_truncation_at_time_limit():
     ({"success_tolerance": 0.0}, "success_tolerance"),
     ({"J": -1.0}, "J must be > 0"),
     ({"nonsense": 1}, "bad option"),
+    ({"dynamics": "rk4"}, "unknown dynamics"),
+    ({"reward": "shaped"}, "unknown reward"),
+    ({"success_hold": 201}, "shorter than the success hold"),
+    ({"sparse_reward": 0.0}, "sparse_reward"),
 ])
 def test_bad_options_are_refused(options, message):
     with pytest.raises(ValueError, match=message):
@@ -131,3 +136,124 @@ def test_suggested_target_entropy_matches_the_gaussian_entropy():
     for tol in (0.001, 0.025):
         motor = envs.make("dc_motor", success_tolerance=tol)
         assert motor.suggested_target_entropy() == pytest.approx(norm(0, tol / 3).entropy())
+
+
+# ------------------------------------------------- the authors' motor (gym-dcmotor 0.2)
+def authors_motor(reward="per_step"):
+    return envs.make("dc_motor", dynamics="gym_dcmotor", observe_current=False,
+                     success_hold=11, success_tolerance=0.025, reward=reward)
+
+
+EPISODE_ACTIONS = {
+    "random": lambda rng: rng.uniform(-1, 1, 200),
+    "held": lambda rng: np.repeat(rng.uniform(-1, 1, 4), 50),
+}
+
+
+def first_try_error(x, step_size, volts):
+    """|x5 - x4| of the package's first RK45 try of an env step (numpy, closed form)."""
+    A, Bu = continuous_dynamics(0.01, 0.1, 0.01, 0.01, 1.0, 0.5)
+    h = min(step_size, 0.5)
+    Z = h * A
+    f0 = A @ x + Bu @ np.array([volts, 0.0])
+    return np.linalg.norm(h * np.linalg.matrix_power(Z, 4) @ (Z / 2080 - np.eye(2) / 780) @ f0)
+
+
+def teacher_forced_steps(reward: str, episodes: int = 8):
+    """Every step of whole episodes of the package's own motor (gym-dcmotor 0.2, the
+    authors' tolerance 0.025, episode ends on success), alternately under random and
+    held actions. Before each step our env is given the package's state (x, solver step
+    size, hold count) and takes the same action. Yields (our state after the step,
+    package's (x, reward, terminated, success), whether the package's step is set by
+    rounding noise)."""
+    dcmotor_env = pytest.importorskip("gym_dcmotor.envs.dcmotor_env")
+    env = authors_motor("per_step" if reward == "sparse" else reward)
+    step = jax.jit(env.step)
+    dtype = jnp.result_type(float)
+    rng = np.random.default_rng(7)
+    for episode in range(episodes):
+        package = dcmotor_env.DCMotor(reward_type=reward, continuing_task=False, tolerance=0.025)
+        package.reset(seed=episode)
+        goal = float(rng.uniform(-1, 1))
+        package.set_goal(np.array([goal * package._omega_max]))
+        state = env.reset_with_goal(jax.random.key(0), jnp.array([goal]))
+        for action in EPISODE_ACTIONS[("random", "held")[episode % 2]](rng):
+            x, step_size = package._state["observation"].copy(), package._stepper._h
+            state = state.replace(
+                pipeline_state=state.pipeline_state._replace(
+                    x=jnp.asarray(x, dtype), step_size=jnp.asarray(step_size, dtype)),
+                obs=jnp.asarray([x[1] / package._omega_max], dtype),
+                info={**state.info, "hold": jnp.asarray(package._steps_close, jnp.int32)})
+            # A try so short that |x5 - x4| is below ~1e4 ulps of the state: the package's
+            # float64 error estimate (a difference of two near-equal sums) is then rounding
+            # noise, and so is the step size after it and the length of the step's last try
+            noisy = first_try_error(x, step_size, action * 24.0) < 1e-11
+            obs, reward_, terminated, _, info = package.step(np.array([action * 24.0]))
+            state = step(state, jnp.array([action], dtype))
+            yield state, (obs["observation"], reward_, terminated, info["success"]), noisy
+            if terminated:
+                break
+
+
+def check_against_package(reward: str, state_tolerance: float):
+    errors, noisy_steps = [], []
+    for state, (x, reward_, terminated, success), noisy in teacher_forced_steps(reward):
+        noisy_steps.append(noisy)
+        if noisy:
+            continue
+        scale = np.array([23.976, 2.3976])  # i_max, w_max of the package's motor
+        errors.append(np.max(np.abs(np.asarray(state.pipeline_state.x, np.float64) - x) / scale))
+        np.testing.assert_allclose(float(state.reward), reward_, rtol=1e-5, atol=1e-7)
+        assert bool(state.info["success"]) == bool(success)
+        # the package's time limit (200 steps) is gymnasium's TimeLimit, not the class's
+        assert bool(state.done) == (bool(terminated) or int(state.info["steps"]) == 200)
+    assert len(noisy_steps) > 1000 and np.mean(noisy_steps) < 0.02  # measured: 0.5 %
+    assert max(errors) < state_tolerance, max(errors)
+
+
+@pytest.mark.parametrize("reward", ["sparse", "dense"])
+def test_gym_dcmotor_step_matches_the_package_in_float64(reward):
+    """In float64 (the package's precision), whole episodes step by step: state to 1e-7
+    of its range (measured 2e-8), reward, success and termination as the package's."""
+    with jax.enable_x64(True):
+        check_against_package(reward, 1e-7)
+
+
+def test_gym_dcmotor_step_matches_the_package_in_float32():
+    """The same in float32, the precision of training: state to 1e-5 (measured 2.5e-6)."""
+    check_against_package("sparse", 1e-5)
+
+
+def test_gym_dcmotor_responds_slowly_and_carries_its_step_size():
+    """The restart quirk: 12 V from rest moves the speed by ~0.001 of its range in the
+    first step (the exact motor: 0.27), as the package's own run gives (research note:
+    0.0010, 0.0066, 0.0195 after steps 1-3); the solver's step size is carried on."""
+    env = envs.make("dc_motor", dynamics="gym_dcmotor", start_at_rest=True)
+    state = env.reset_with_goal(jax.random.key(0), jnp.array([0.5]))
+    assert float(state.pipeline_state.step_size) == 0.5
+    speeds = []
+    for _ in range(3):
+        state = env.step(state, jnp.array([0.5]))
+        speeds.append(float(state.obs[0]))
+    np.testing.assert_allclose(speeds, [0.0010, 0.0066, 0.0195], atol=5e-4)
+    assert float(state.pipeline_state.step_size) < 0.5
+    exact = envs.make("dc_motor", start_at_rest=True)
+    first = exact.step(exact.reset_with_goal(jax.random.key(0), jnp.array([0.5])), jnp.array([0.5]))
+    assert float(first.obs[0]) > 0.25
+
+
+def test_rewards_and_speed_only_observation():
+    """per_step pays on every in-band step, dense is the package's shaped reward; the
+    speed-only observation drops the current."""
+    env = authors_motor("per_step")
+    assert env.observation_size == 1 and env.success_hold == 11
+    state = env.reset_with_goal(jax.random.key(0), jnp.array([0.3]))
+    assert state.obs.shape == (1,)
+    motor = envs.make("dc_motor", reward="per_step")
+    states = hold_at(motor, 0.5, [0.5] * 3)
+    assert [float(s.reward) for s in states] == [1.0, 1.0, 1.0]
+    dense = envs.make("dc_motor", reward="dense")
+    obs, next_obs, goal = jnp.array([0.1, 0.0]), jnp.array([0.3, 0.0]), jnp.array([0.5])
+    w_max = dense.w_max
+    expected = -0.1 * (0.2 * w_max) ** 2 - 0.001 * (0.2 * w_max) ** 2
+    np.testing.assert_allclose(float(dense.dense_reward(obs, next_obs, goal)), expected, rtol=1e-6)
