@@ -44,6 +44,8 @@ from envs.base import GoalEnv
 #: error tolerance of the gym-dcmotor package's RK45 (`dcmotor_env.py`, `RK45(..., 1e-4)`)
 RK45_TOLERANCE = 1e-4
 DYNAMICS = ("exact", "gym_dcmotor")
+#: tries of the solver loop after which an env step ends regardless (see `rk45_env_step`)
+MAX_TRIES = 10_000
 
 
 def continuous_dynamics(
@@ -79,31 +81,45 @@ def rk45_env_step(A: jax.Array, forcing: jax.Array, x: jax.Array, step_size: jax
     Every try starts from `x` (the package's restart quirk); a try of length h is
     accepted when R = |x5 - x4| / h <= tolerance, the time left shrinks by h, and h is
     scaled by (tolerance / (2 R))^(1/4) (by 1 when R = 0) after every try. Returns the
-    last accepted try's state and the step size carried to the next env step."""
+    last accepted try's state and the step size carried to the next env step. After
+    `MAX_TRIES` tries the step ends where it is (a guard against a stalled step size
+    inside a compiled loop; never reached in the tests, whose steps take ~10-25)."""
     f0 = A @ x + forcing
     eye = jnp.eye(x.shape[0], dtype=x.dtype)
+    A4 = jnp.linalg.matrix_power(A, 4)
+    log_tolerance = jnp.log(jnp.asarray(tolerance, x.dtype))
 
     def tries_left(carry):
-        return carry[2] > 0
+        return (carry[2] > 0) & (carry[3] < MAX_TRIES)
 
     def attempt(carry):
-        accepted, h, remaining = carry
+        accepted, h, remaining, tries = carry
         h = jnp.minimum(jnp.minimum(h, dt), remaining)
         Z = h * A
         Z2 = Z @ Z
         fourth_order = eye + Z / 2 + Z2 / 6 + Z2 @ Z / 24 + Z2 @ Z2 / 104
-        # |x5 - x4| / h with x5 - x4 = h Z^4 (Z / 2080 - I / 780) f0
-        error = jnp.linalg.norm(Z2 @ Z2 @ (Z / 2080 - eye / 780) @ f0)
-        accept = error <= tolerance
+        # R = |x5 - x4| / h = h^4 |A^4 (Z / 2080 - I / 780) f0|, in logs: the short last
+        # try of a step has R far below float32's range, where R = 0 would stall h
+        size = scaled_norm(A4 @ (Z / 2080 - eye / 780) @ f0)
+        log_error = 4 * jnp.log(h) + jnp.log(size)
+        accept = log_error <= log_tolerance
         accepted = jnp.where(accept, x + h * fourth_order @ f0, accepted)
         remaining = jnp.where(accept, remaining - h, remaining)
-        safe = jnp.where(error > 0, error, 1.0)
-        h = h * jnp.where(error > 0, (tolerance / (2 * safe)) ** 0.25, 1.0)
-        return accepted, h, remaining
+        # h *= (tolerance / (2 R))^(1/4), unchanged when R = 0 (the package's rule)
+        growth = jnp.exp((log_tolerance - jnp.log(2.0) - log_error) / 4)
+        h = h * jnp.where(size > 0, growth, 1.0)
+        return accepted, h, remaining, tries + 1
 
-    accepted, step_size, _ = jax.lax.while_loop(
-        tries_left, attempt, (x, step_size, jnp.asarray(dt, x.dtype)))
+    accepted, step_size, _, _ = jax.lax.while_loop(
+        tries_left, attempt, (x, step_size, jnp.asarray(dt, x.dtype), 0))
     return accepted, step_size
+
+
+def scaled_norm(v: jax.Array) -> jax.Array:
+    """Euclidean norm without underflow of the squares: max|v| |v / max|v||."""
+    largest = jnp.max(jnp.abs(v))
+    safe = jnp.where(largest > 0, largest, 1.0)
+    return largest * jnp.sqrt(jnp.sum((v / safe) ** 2))
 
 
 class DCMotor(GoalEnv):

@@ -49,6 +49,17 @@ class SACConfig:
     #: `gradient_steps` updates every `train_every` env steps (the paper tuned 6-16)
     train_every: int = 8
     gradient_steps: int = 1
+    #: the behaviour policy's noise (`pcljax.exploration`): "gaussian" (i.i.d. per step)
+    #: or "gsde" (SB3's generalised state-dependent exploration, as the authors ran)
+    exploration: str = "gaussian"
+    #: gSDE: env steps between redraws of each env's exploration matrix; unset: a redraw
+    #: at every SAC update call (the authors' loop, which never runs SB3's rollout
+    #: collection, so the matrix changes once per gradient step only)
+    gsde_resample_every: int | None = None
+    #: gSDE: initial log-std of the exploration matrix and the clip of the pre-squash
+    #: mean (SB3's `log_std_init` -3 and `clip_mean` 2 under `use_sde=True`)
+    gsde_log_std_init: float = -3.0
+    gsde_clip_mean: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -147,6 +158,11 @@ class TrainConfig:
     #: on a single CPU device for large networks, where batched matmuls were slower;
     #: see `trainer.sequential_sac_updates`)
     run_updates: str = "auto"
+    #: the policy of coverage evaluations: "deterministic" (tanh of the mean; the paper's
+    #: attempts) or "exploring" (the behaviour policy with its noise frozen at the
+    #: evaluation's start: the authors' evaluator, one stochastic pass under gSDE; fresh
+    #: noise every step for the Gaussian). Attempts per goal: env_options.eval_attempts
+    eval_policy: str = "deterministic"
     sac: SACConfig = field(default_factory=SACConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     pcl: PCLConfig = field(default_factory=PCLConfig)
@@ -470,6 +486,15 @@ def validate(config: TrainConfig) -> TrainConfig:
             f"sac.warmup_action_repeat must be > 0, got {sac.warmup_action_repeat}")
     require(sac.train_every > 0, f"sac.train_every must be > 0, got {sac.train_every}")
     require(sac.gradient_steps > 0, f"sac.gradient_steps must be > 0, got {sac.gradient_steps}")
+    require(sac.exploration in ("gaussian", "gsde"),
+            f"sac.exploration must be gaussian or gsde, got {sac.exploration!r}")
+    require(sac.gsde_resample_every is None or sac.gsde_resample_every >= 1,
+            f"sac.gsde_resample_every must be >= 1 env step (unset: once per SAC update), "
+            f"got {sac.gsde_resample_every}")
+    require(sac.gsde_clip_mean >= 0, f"sac.gsde_clip_mean must be >= 0 (0: no clip), "
+            f"got {sac.gsde_clip_mean}")
+    require(config.eval_policy in ("deterministic", "exploring"),
+            f"eval_policy must be deterministic or exploring, got {config.eval_policy!r}")
     require(0 <= replay.her_ratio <= 1,
             f"replay.her_ratio must be in [0, 1], got {replay.her_ratio}")
     require(replay.capacity >= config.num_envs,

@@ -318,11 +318,13 @@ def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
     targets = eval_goal_set(env, goals, attempts)
     keys = jax.random.split(jax.random.key(seed), config.runs)
 
-    def one(actor_params, key):
-        return rollout(env, trainer.sac.deterministic_action, actor_params,
-                       jnp.asarray(targets), key, record)
+    def one(policy, key):
+        return rollout(env, trainer.evaluation_policy, policy, jnp.asarray(targets), key,
+                       record)
 
-    result = jax.device_get(jax.jit(jax.vmap(one))(state.runs.sac.actor_params, keys))
+    policy = (state.runs.sac.actor_params,
+              trainer.frozen_exploration(state.runs.exploration, len(targets)))
+    result = jax.device_get(jax.jit(jax.vmap(one))(policy, keys))
     success, paths = result if record else (result, None)
     count = env.eval_attempts if attempts is None else attempts
     report = {"step": step, "goals": targets[::count], "attempts": count,

@@ -1,7 +1,8 @@
 """Goal-conditioned soft actor-critic (Haarnoja et al. 2018), jitted end to end.
 
-The agent sees `concat(obs, goal)`. Actor: tanh-squashed diagonal Gaussian (distrax).
-Critic: twin Q networks evaluated as one vmapped ensemble, Polyak-averaged targets.
+The agent sees `concat(obs, goal)`. Actor: a tanh-squashed Gaussian policy whose noise
+process (i.i.d. per step, or gSDE) is chosen in `pcljax.exploration`. Critic: twin Q
+networks evaluated as one vmapped ensemble, Polyak-averaged targets.
 Temperature: learned towards target entropy -|A| by default, or fixed.
 
 Numeric hyperparameters (learning rate, gamma, tau) arrive as traced values in `hp`, so
@@ -14,39 +15,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import NamedTuple
 
-import distrax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
 
-LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
-
-
-class MLP(nn.Module):
-    """Dense -> ReLU blocks."""
-
-    hidden: Sequence[int]
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return x
-
-
-class Actor(nn.Module):
-    """Mean and log-std of the pre-squash Gaussian."""
-
-    hidden: Sequence[int]
-    action_size: int
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = MLP(self.hidden)(x)
-        mean = nn.Dense(self.action_size)(x)
-        log_std = jnp.clip(nn.Dense(self.action_size)(x), LOG_STD_MIN, LOG_STD_MAX)
-        return mean, log_std
+from pcljax.exploration import MLP, make_policy
 
 
 class QNetwork(nn.Module):
@@ -76,12 +50,6 @@ class TwinCritic(nn.Module):
         return ensemble(self.hidden)(x, action)
 
 
-def policy_distribution(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
-    """tanh(N(mean, exp(log_std))) with an exact log-density (distrax's Tanh bijector)."""
-    base = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
-    return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
-
-
 class SACState(NamedTuple):
     actor_params: dict
     critic_params: dict
@@ -96,9 +64,9 @@ class SACState(NamedTuple):
 class SAC:
     """Networks, losses and the fused update of goal-conditioned SAC.
 
-    Static configuration (layer sizes, whether the temperature learns) is fixed at
-    construction; numeric hyperparameters come in `hp` at call time:
-    `learning_rate`, `gamma`, `tau`, `init_temperature`.
+    Static configuration (layer sizes, the exploration kind and its gSDE settings,
+    whether the temperature learns) is fixed at construction; numeric hyperparameters
+    come in `hp` at call time: `learning_rate`, `gamma`, `tau`, `init_temperature`.
     """
 
     def __init__(
@@ -109,10 +77,15 @@ class SAC:
         hidden: Sequence[int] = (256, 256),
         learn_temperature: bool = True,
         target_entropy: float | None = None,
+        exploration: str = "gaussian",
+        gsde_log_std_init: float = -3.0,
+        gsde_clip_mean: float = 2.0,
     ):
         self.input_size = obs_size + goal_size
         self.action_size = action_size
-        self.actor = Actor(tuple(hidden), action_size)
+        self.policy = make_policy(exploration, hidden, action_size, gsde_log_std_init,
+                                  gsde_clip_mean)
+        self.actor = self.policy.network
         self.critic = TwinCritic(tuple(hidden))
         self.learn_temperature = learn_temperature
         self.target_entropy = -float(action_size) if target_entropy is None else target_entropy
@@ -140,22 +113,23 @@ class SAC:
     def sample_action(
         self, actor_params: dict, x: jax.Array, key: jax.Array
     ) -> tuple[jax.Array, jax.Array]:
-        """A stochastic action in [-1, 1] and its log-probability."""
-        mean, log_std = self.actor.apply(actor_params, x)
-        return policy_distribution(mean, log_std).sample_and_log_prob(seed=key)
+        """Stochastic actions in [-1, 1] of a batch (noise drawn from `key`) and their
+        log-probabilities."""
+        return self.policy.sample(actor_params, x, self.policy.draw_noise(key))
 
     def deterministic_action(self, actor_params: dict, x: jax.Array) -> jax.Array:
         """tanh(mean): the action used for evaluation and goal scoring."""
-        mean, _ = self.actor.apply(actor_params, x)
-        return jnp.tanh(mean)
+        return self.policy.mode(actor_params, x)
 
     # ---------------------------------------------------------------------- losses
     def critic_loss(
-        self, critic_params: dict, state: SACState, batch: dict, key: jax.Array, hp: dict
+        self, critic_params: dict, state: SACState, batch: dict, noise: jax.Array, hp: dict
     ) -> tuple[jax.Array, dict]:
         """0.5 * sum_i mean (Q_i(s, a) - y)^2 with the soft Bellman target
-        y = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s'))."""
-        next_action, next_log_prob = self.sample_action(state.actor_params, batch["next_x"], key)
+        y = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s')); `noise`
+        of the policy's `draw_noise` (a key for the Gaussian policy)."""
+        next_action, next_log_prob = self.policy.sample(state.actor_params, batch["next_x"],
+                                                        noise)
         next_q = self.critic.apply(state.target_critic_params, batch["next_x"], next_action)
         alpha = jnp.exp(state.log_alpha)
         soft_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
@@ -167,10 +141,10 @@ class SAC:
 
     def actor_loss(
         self, actor_params: dict, critic_params: dict, log_alpha: jax.Array, x: jax.Array,
-        key: jax.Array,
+        noise: jax.Array,
     ) -> tuple[jax.Array, jax.Array]:
         """mean(alpha log pi(a|s) - min_i Q_i(s, a)), a ~ pi; also returns log pi."""
-        action, log_prob = self.sample_action(actor_params, x, key)
+        action, log_prob = self.policy.sample(actor_params, x, noise)
         q = jnp.min(self.critic.apply(critic_params, x, action), axis=0)
         loss = jnp.mean(jnp.exp(log_alpha) * log_prob - q)
         return loss, log_prob
@@ -193,16 +167,16 @@ class SAC:
         `batch`: x = obs ++ goal, action, reward, next_x, terminal (1 on success: no
         bootstrap; a time-limit truncation bootstraps).
         """
-        critic_key, actor_key = jax.random.split(key)
+        critic_noise, actor_noise = self.policy.update_noise(key)
         lr = hp["learning_rate"]
         (_, critic_info), critic_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(
-            state.critic_params, state, batch, critic_key, hp
+            state.critic_params, state, batch, critic_noise, hp
         )
         critic_params, critic_opt = self._apply(
             critic_grads, state.critic_opt, state.critic_params, lr
         )
         (actor_loss, log_prob), actor_grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
-            state.actor_params, critic_params, state.log_alpha, batch["x"], actor_key
+            state.actor_params, critic_params, state.log_alpha, batch["x"], actor_noise
         )
         actor_params, actor_opt = self._apply(actor_grads, state.actor_opt, state.actor_params, lr)
         log_alpha, alpha_opt = state.log_alpha, state.alpha_opt

@@ -52,6 +52,8 @@ class RunState(NamedTuple):
     episode_return: jax.Array  # [E]
     #: the warm-up's current random action per env (held for `warmup_action_repeat`)
     warmup_action: jax.Array  # [E, A]
+    #: the behaviour policy's noise state (gSDE: an exploration matrix per env)
+    exploration: Any
 
 
 class TrainState(NamedTuple):
@@ -159,7 +161,8 @@ class Trainer:
         target_entropy = (env.suggested_target_entropy() if sac_cfg.target_entropy is None
                           else sac_cfg.target_entropy)
         self.sac = SAC(self.obs_size, env.goal_size, env.action_size, sac_cfg.hidden,
-                       sac_cfg.learn_temperature, target_entropy)
+                       sac_cfg.learn_temperature, target_entropy, sac_cfg.exploration,
+                       sac_cfg.gsde_log_std_init, sac_cfg.gsde_clip_mean)
         self.curriculum = make_curriculum(config, env)
         self.train_period, self.updates_per_call = schedule(
             sac_cfg.train_every, E, "sac.train_every")
@@ -171,12 +174,28 @@ class Trainer:
         # learning starts after the random warm-up, once a batch can be drawn
         self.learning_starts = max(sac_cfg.warmup_steps, sac_cfg.batch_size)
         self.iterations_per_eval = config.eval_every // E
-        self.evaluate = make_evaluate(env, self.sac.deterministic_action)
+        self.evaluate = make_evaluate(env, self.evaluation_policy)
         # HER's relabelling is compiled in if any run of the batch relabels
         self.use_her = any(c.replay.her_ratio > 0 for _, c in variants(config))
         self.sequential_updates = sequential_sac_updates(config, self.obs_size, env)
 
     # ------------------------------------------------------------------- pieces
+    def evaluation_policy(self, policy: tuple, x: jax.Array, key: jax.Array) -> jax.Array:
+        """Actions of coverage evaluations (`eval_policy`); `policy` is (actor params, the
+        behaviour noise state frozen for the evaluation)."""
+        actor_params, exploration = policy
+        if self.config.eval_policy == "deterministic":
+            return self.sac.deterministic_action(actor_params, x)
+        return self.sac.policy.explore(actor_params, x, exploration, key)
+
+    @staticmethod
+    def frozen_exploration(exploration: Any, episodes: int) -> Any:
+        """Per run (leading axis), its first env's noise state for every evaluation
+        episode: [K, E, ...] -> [K, episodes, ...] (under gSDE one pass of a fixed
+        perturbed controller, as the authors' evaluator ran)."""
+        return jax.tree.map(lambda leaf: jnp.broadcast_to(
+            leaf[:, :1], (leaf.shape[0], episodes, *leaf.shape[2:])), exploration)
+
     def policy(self, actor_params: dict) -> Callable[[jax.Array, jax.Array], jax.Array]:
         """The deterministic goal-conditioned policy a curriculum scores goals with."""
         return lambda obs, goals: self.sac.deterministic_action(
@@ -223,6 +242,7 @@ class Trainer:
         if self.use_her:
             future = rb.future_index(replay, index, future_key)
             future_goal = env.achieved_goal(replay.next_obs[future.slot, future.env])
+            within = env.goal_reached(env.achieved_goal(batch["next_obs"]), future_goal)
             reached = jnp.ones(goal.shape[0], bool)
             for lag in range(env.success_hold):
                 earlier, valid = rb.previous_index(replay, index, lag)
@@ -230,7 +250,9 @@ class Trainer:
                 reached = reached & valid & env.goal_reached(achieved, future_goal)
             relabel = jax.random.uniform(relabel_key, reward.shape) < hp["replay"]["her_ratio"]
             goal = jnp.where(relabel[:, None], future_goal, goal)
-            reward = jnp.where(relabel, reached.astype(jnp.float32), reward)
+            relabelled_reward = env.reward(batch["obs"], batch["next_obs"], future_goal, within,
+                                           reached.astype(jnp.float32))
+            reward = jnp.where(relabel, relabelled_reward, reward)
             terminal = jnp.where(relabel, reached.astype(jnp.float32), terminal)
         return {
             "x": jnp.concatenate([batch["obs"], goal], axis=-1),
@@ -282,7 +304,7 @@ class Trainer:
     # --------------------------------------------------------------------- init
     def _init_run(self, key: jax.Array, hp: dict) -> RunState:
         E = self.config.num_envs
-        sac_key, cur_key, reset_key, goal_key, key = jax.random.split(key, 5)
+        sac_key, cur_key, reset_key, goal_key, noise_key, key = jax.random.split(key, 6)
         sac_state = self.sac.init(sac_key, hp["sac"])
         curriculum = self.curriculum.init(cur_key, hp)
         env_state = jax.vmap(self.env.reset)(jax.random.split(reset_key, E))
@@ -291,8 +313,9 @@ class Trainer:
         env_state = jax.vmap(self.env.set_goal)(env_state, goals)
         replay = rb.init(self.capacity_per_env, E, self.obs_size, self.env.action_size,
                          self.env.goal_size)
+        exploration = self.sac.policy.init_exploration(noise_key, sac_state.actor_params, E)
         return RunState(env_state, sac_state, replay, curriculum, key, jnp.zeros(E),
-                        jnp.zeros((E, self.env.action_size)))
+                        jnp.zeros((E, self.env.action_size)), exploration)
 
     def init(self, keys: jax.Array, hp: dict) -> TrainState:
         """K fresh runs from K keys and hyperparameters with a leading axis K
@@ -312,7 +335,8 @@ class Trainer:
         policy_key, random_key = jax.random.split(key)
         state = run.env_state
         x = jnp.concatenate([state.obs, state.info["goal"]], axis=-1)
-        policy_action, _ = self.sac.sample_action(run.sac.actor_params, x, policy_key)
+        policy_action = self.sac.policy.explore(run.sac.actor_params, x, run.exploration,
+                                                policy_key)
         redraw = state.info["steps"] % self.config.sac.warmup_action_repeat == 0
         fresh = jax.random.uniform(random_key, policy_action.shape, minval=-1.0, maxval=1.0)
         held = jnp.where(redraw[:, None], fresh, run.warmup_action)
@@ -351,7 +375,7 @@ class Trainer:
     def _iteration(self, state: TrainState, hp: dict):
         runs, env_steps = state
         E = self.config.num_envs
-        keys = jax.vmap(lambda k: jax.random.split(k, 5))(runs.key)
+        keys = jax.vmap(lambda k: jax.random.split(k, 6))(runs.key)
         runs = runs._replace(key=keys[:, 0])
         random_phase = env_steps < self.config.sac.warmup_steps
         runs = jax.vmap(self._step_run, in_axes=(0, 0, None))(runs, keys[:, 1], random_phase)
@@ -371,6 +395,12 @@ class Trainer:
             return runs._replace(sac=sac_state), metrics
 
         train_now = learning & (iteration % self.train_period == 0)
+        # new exploration noise, drawn from the policy before this call's updates
+        every = self.config.sac.gsde_resample_every
+        redraw_now = train_now if every is None else iteration % every == 0
+        runs = runs._replace(exploration=jax.vmap(
+            self.sac.policy.redraw, in_axes=(0, 0, 0, None))(
+                runs.exploration, runs.sac.actor_params, keys[:, 5], redraw_now))
         runs, sac_metrics = self._maybe(train_now, train, runs)
         metrics = {"episode": episode, "sac": sac_metrics, "env_steps": env_steps,
                    "ran": {"sac": train_now}}
@@ -405,7 +435,9 @@ class Trainer:
         keys = jax.vmap(jax.random.split)(runs.key)
         runs = runs._replace(key=keys[:, 0])
         if evaluate:
-            success = jax.vmap(self.evaluate)(runs.sac.actor_params, keys[:, 1])
+            policy = (runs.sac.actor_params,
+                      self.frozen_exploration(runs.exploration, self.evaluate.episodes))
+            success = jax.vmap(self.evaluate)(policy, keys[:, 1])
         else:
             success = jnp.full((keys.shape[0], 1), jnp.nan)
         summary = summarise(trace, success)

@@ -257,3 +257,15 @@ def test_rewards_and_speed_only_observation():
     w_max = dense.w_max
     expected = -0.1 * (0.2 * w_max) ** 2 - 0.001 * (0.2 * w_max) ** 2
     np.testing.assert_allclose(float(dense.dense_reward(obs, next_obs, goal)), expected, rtol=1e-6)
+
+
+def test_gym_dcmotor_recovers_from_a_tiny_carried_step_size():
+    """A step's last try can be very short; its error estimate then lies far below
+    float32's range. Computed in logs, the step size grows back at once (as in the
+    package's float64) instead of stalling the solver loop for ~1e5 tries."""
+    env = envs.make("dc_motor", dynamics="gym_dcmotor")
+    state = env.reset(jax.random.key(0))
+    state = state.replace(pipeline_state=state.pipeline_state._replace(
+        step_size=jnp.float32(1e-9)))
+    state = jax.jit(env.step)(state, jnp.array([-0.2]))
+    assert float(state.pipeline_state.step_size) > 1e-3

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from pcljax.sac import SAC, policy_distribution
+from pcljax.exploration import tanh_gaussian as policy_distribution
+from pcljax.sac import SAC
 
 HP = {"learning_rate": jnp.float32(1e-3), "gamma": jnp.float32(0.9), "tau": jnp.float32(0.1),
       "init_temperature": jnp.float32(0.5)}
