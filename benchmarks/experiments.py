@@ -12,6 +12,9 @@ Settings:
   defaults  only what defines the experiment (env, curriculum, strategy, adaptive
             quantiles, steps) taken from the packaged config; every hyperparameter at
             pcljax's default
+  authors   the packaged `<name>-authors` config: the paper's exp_1 hyperparameters
+            trained as the authors' public code trains them (their motor / maze wrapper,
+            SB3 SAC with gSDE, no HER, their evaluator; README "The authors' setting")
 
 `run` writes one run folder per (setting, experiment) under OUT/<setting>/<name>, plus
 `experiment.json` there (wall time, machine). A complete folder is skipped and one with a
@@ -45,7 +48,7 @@ EXPERIMENTS = {
     "square21-pcl-weighted-adaptive": "21x21 maze",
     "square21-pcl-multiweighted-adaptive": "21x21 maze",
 }
-SETTINGS = ("paper", "defaults")
+SETTINGS = ("paper", "defaults", "authors")
 #: fields a "defaults" experiment keeps from its packaged config (dotted names)
 DEFINING = ("env", "env_options", "curriculum", "steps", "pcl.strategy",
             "pcl.adaptive_quantiles")
@@ -74,7 +77,7 @@ def experiment_config(name: str, setting: str, seeds: int, steps: int | None = N
 
     if setting not in SETTINGS:
         raise ValueError(f"unknown setting {setting!r}; choose from {', '.join(SETTINGS)}")
-    data = load_file(name)
+    data = load_file(f"{name}-authors" if setting == "authors" else name)
     if setting == "defaults":
         packaged, data = from_dict(data), {}
         for dotted in DEFINING:

@@ -356,9 +356,21 @@ def to_toml(config: TrainConfig) -> str:
     return "\n".join(section(to_dict(config), "")) + "\n"
 
 
-def load_file(path: str | Path) -> dict:
+def merge(base: dict, override: dict) -> dict:
+    """`base` with `override` laid over it, table by table (neither is changed)."""
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict) and key != "vary":
+            merged[key] = merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def load_file(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
     """Parse a TOML or JSON config file (or a packaged config by name) into a dict
-    (not yet validated)."""
+    (not yet validated). `extends = "name"` (or a list of names) in a file lays it over
+    those configs, in order: packaged names, or paths relative to the file."""
     path = find_config(path)
     try:
         text = path.read_text()
@@ -366,11 +378,21 @@ def load_file(path: str | Path) -> dict:
         raise ConfigError(f"cannot read config file {path}: {error.strerror} (packaged "
                           f"configs: {', '.join(packaged_configs())})") from None
     try:
-        if path.suffix == ".json":
-            return json.loads(text)
-        return tomllib.loads(text)
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as error:
         raise ConfigError(f"malformed config file {path}: {error}") from None
+    bases = data.pop("extends", [])
+    bases = [bases] if isinstance(bases, str) else bases
+    if not (isinstance(bases, list) and all(isinstance(b, str) for b in bases)):
+        raise ConfigError(f"{path}: extends must be a config name or a list of them")
+    if path.resolve() in _seen:
+        raise ConfigError(f"{path}: extends itself (through {' -> '.join(map(str, _seen))})")
+    merged: dict = {}
+    for base in bases:
+        local = path.parent / base
+        merged = merge(merged, load_file(local if local.is_file() else base,
+                                         (*_seen, path.resolve())))
+    return merge(merged, data)
 
 
 def _parse_literal(text: str) -> Any:
