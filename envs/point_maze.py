@@ -31,10 +31,19 @@ The model is built for speed under MJX, and the same model runs on native MuJoCo
   speed. What is left in float32 is rounding, amplified where the ball glances off a
   wall's convex corner; the tests bound it.
 
-Observation [x, y, vx, vy, 1 - steps / episode_length]; the achieved goal is (x, y);
-success when the Euclidean distance to the goal is <= `success_tolerance` (0.45, as in
-gymnasium-robotics' sparse reward). The base class adds the sparse reward, termination
+Observation [x, y, vx, vy, 1 - steps / episode_length] (`time_feature="remaining"`:
+the raw steps left, episode_length - steps, as the authors' maze wrapper appends it);
+the achieved goal is (x, y); success when the Euclidean distance to the goal is <=
+`success_tolerance` (0.45, as in gymnasium-robotics' sparse reward). The base class adds
+the reward (`reward="hold"`: `sparse_reward` on success, 1 by default and 100 in the
+authors' sparse mode; "dense": the authors' -(1 - exp(-d)) + 5 [d <= 0.45]), termination
 on success and truncation at `episode_length`.
+
+The authors' wrapper (algosrl `util/envadaptors.py` `MazeEnvWrapper`) also perturbs every
+goal, training and evaluation goals alike, with gymnasium-robotics' xy noise and redraws
+it while it lies in a wall or within 0.5 s of the start position: `goal_noise` (their
+0.25; 0 here by default) and `goal_clearance="start"` (default "start_cell": 0.5 s from
+the start cell's centre, as below).
 
 Starts: a reset cell drawn uniformly, its centre plus uniform noise of +-`position_noise`
 s on x and y, at rest. For mazes without "g"/"r"/"c" cells (the plain U, medium and
@@ -145,6 +154,8 @@ def build_mjcf(
 
 
 class PointMaze(GoalEnv):
+    REWARDS = (*GoalEnv.REWARDS, "dense")
+
     """Goal-conditioned MJX point maze (see the module docstring).
 
     `maze` is a registered layout name (`envs.maze_layouts.LAYOUTS`) or a layout itself;
@@ -164,7 +175,22 @@ class PointMaze(GoalEnv):
         solver_iterations: int = 2,
         ls_iterations: int = 1,
         max_geom_pairs: int | None = 4,
+        reward: str = "hold",
+        sparse_reward: float = 1.0,
+        time_feature: str = "fraction",
+        goal_noise: float = 0.0,
+        goal_clearance: str = "start_cell",
     ):
+        if time_feature not in ("fraction", "remaining"):
+            raise ValueError(f"time_feature must be fraction or remaining, got {time_feature!r}")
+        if goal_clearance not in ("start_cell", "start"):
+            raise ValueError(f"goal_clearance must be start_cell or start, got "
+                             f"{goal_clearance!r}")
+        if not 0 <= goal_noise <= 0.5:
+            raise ValueError(f"goal_noise must be in [0, 0.5] (of a cell), got {goal_noise}")
+        self.time_feature = time_feature
+        self.goal_noise = float(goal_noise)
+        self.goal_clearance = goal_clearance
         if isinstance(maze, str):
             if maze not in LAYOUTS:
                 raise ValueError(f"unknown maze {maze!r}; choose one of {', '.join(LAYOUTS)}")
@@ -209,7 +235,12 @@ class PointMaze(GoalEnv):
             success_tolerance=success_tolerance,
             episode_length=episode_length,
             eval_attempts=eval_attempts,
+            reward=reward,
+            sparse_reward=sparse_reward,
         )
+        free = np.zeros((self.rows, self.cols), bool)
+        free[tuple(cells.free.T)] = True
+        self._free = jnp.asarray(free)
         self.goal_centres = self.cell_to_xy(cells.goals).astype(np.float32)
         self.reset_centres = self.cell_to_xy(cells.resets).astype(np.float32)
         goal_set = {tuple(c) for c in cells.goals.tolist()}
@@ -256,14 +287,39 @@ class PointMaze(GoalEnv):
         """Euclidean distance <= tolerance (gymnasium-robotics' rule)."""
         return jnp.linalg.norm(achieved - goal, axis=-1) <= self.success_tolerance
 
+    def dense_reward(self, obs: jax.Array, next_obs: jax.Array, goal: jax.Array) -> jax.Array:
+        """The authors' dense reward: -(1 - exp(-d)) + 5 [d <= tolerance], d = |xy - g|."""
+        d = jnp.linalg.norm(self.achieved_goal(next_obs) - goal, axis=-1)
+        return -(1.0 - jnp.exp(-d)) + 5.0 * (d <= self.success_tolerance)
+
+    def is_free(self, xy: jax.Array) -> jax.Array:
+        """Whether points (x, y) [..., 2] lie in a free cell of the map."""
+        s = self.maze_size_scaling
+        col = jnp.floor(xy[..., 0] / s + self.cols / 2).astype(jnp.int32)
+        row = jnp.floor(self.rows / 2 - xy[..., 1] / s).astype(jnp.int32)
+        inside = (row >= 0) & (row < self.rows) & (col >= 0) & (col < self.cols)
+        return inside & self._free[jnp.clip(row, 0, self.rows - 1), jnp.clip(col, 0, self.cols - 1)]
+
+    def perturb_goal(self, rng: jax.Array, goals: jax.Array, start: jax.Array) -> jax.Array:
+        """gymnasium-robotics' xy noise on goals [SAMPLE_TRIES, 2] (the same goal or
+        several draws): the first noisy goal in a free cell and clear of `start` (see
+        `_first_apart`), redrawn as the authors' wrapper does; unchanged without noise."""
+        if self.goal_noise == 0:
+            return goals[0]
+        scale = self.goal_noise * self.maze_size_scaling
+        noisy = goals + jax.random.uniform(rng, goals.shape, jnp.float32, -scale, scale)
+        return noisy[self._first_apart(noisy, jnp.reshape(start, (-1, 2)), self.is_free(noisy))]
+
     # ------------------------------------------------------------------- sampling
-    def _first_apart(self, points: jax.Array, others: jax.Array) -> jax.Array:
+    def _first_apart(self, points: jax.Array, others: jax.Array,
+                     allowed: jax.Array | None = None) -> jax.Array:
         """Index of the first of `points` [K, 2] farther than 0.5 s from all of `others`
-        [M, 2] (0 when none is, or when there are no others)."""
-        if others.shape[0] == 0:
-            return jnp.zeros((), jnp.int32)
-        dist = jnp.linalg.norm(points[:, None, :] - others[None, :, :], axis=-1).min(axis=1)
-        return jnp.argmax(dist > 0.5 * self.maze_size_scaling)
+        [M, 2] (and `allowed`, if given); 0 when none is."""
+        ok = jnp.ones(points.shape[0], bool) if allowed is None else allowed
+        if others.shape[0] > 0:
+            dist = jnp.linalg.norm(points[:, None, :] - others[None, :, :], axis=-1).min(axis=1)
+            ok = ok & (dist > 0.5 * self.maze_size_scaling)
+        return jnp.argmax(ok)
 
     def sample_start(self, rng: jax.Array, goal: jax.Array | None = None) -> jax.Array:
         """A start: a uniform reset cell's centre plus the position noise.
@@ -280,27 +336,42 @@ class PointMaze(GoalEnv):
         return centres[pick] + jax.random.uniform(rng_noise, (2,), jnp.float32, -scale, scale)
 
     def sample_goal(self, rng: jax.Array, start: jax.Array | None = None) -> jax.Array:
-        """The uniform baseline: a uniform goal cell, a uniform point in it (+-0.5 s).
+        """The uniform baseline: a uniform goal cell, a uniform point in it (+-0.5 s),
+        plus the `goal_noise`.
 
         Points within 0.5 s of the start's cell centre (of `start`, else of every fixed
-        start cell that is no goal cell) are redrawn, as gymnasium-robotics keeps start
-        and goal apart: `SAMPLE_TRIES` draws, the first far enough is kept (if none is,
-        which has probability below 1e-12 for the registered mazes, the first).
+        start cell that is no goal cell; with `goal_clearance="start"`, of the start
+        position `start` itself) are redrawn, as gymnasium-robotics keeps start and goal
+        apart, and so are noisy points in a wall: `SAMPLE_TRIES` draws, the first valid
+        is kept (if none is, which has probability below 1e-12 for the registered mazes
+        without noise, the first).
         """
         s = self.maze_size_scaling
-        rng_cell, rng_offset = jax.random.split(rng)
+        rng_cell, rng_offset, rng_noise = jax.random.split(rng, 3)
         cells = jax.random.randint(rng_cell, (SAMPLE_TRIES,), 0, len(self.goal_centres))
         offsets = jax.random.uniform(rng_offset, (SAMPLE_TRIES, 2), jnp.float32, -0.5 * s, 0.5 * s)
         goals = jnp.asarray(self.goal_centres)[cells] + offsets
         if start is None:
             avoid = jnp.asarray(self.start_only_centres, jnp.float32)
+        elif self.goal_clearance == "start":
+            avoid = jnp.reshape(jnp.asarray(start, jnp.float32), (1, 2))
         else:
             avoid = self.cell_centre(jnp.reshape(jnp.asarray(start, jnp.float32), (1, 2)))
-        return goals[self._first_apart(goals, avoid)]
+        if self.goal_noise == 0:
+            return goals[self._first_apart(goals, avoid)]
+        return self.perturb_goal(rng_noise, goals, avoid)
+
+    def sample_goal_for(self, rng: jax.Array, obs0: jax.Array) -> jax.Array:
+        """A baseline goal for an episode starting at `obs0`: kept clear of its start
+        position under `goal_clearance="start"` (the authors'), else as `sample_goal`."""
+        if self.goal_clearance == "start":
+            return self.sample_goal(rng, start=self.achieved_goal(obs0))
+        return self.sample_goal(rng)
 
     # -------------------------------------------------------------------- physics
     def _observe(self, data: mjx.Data, steps: jax.Array) -> jax.Array:
-        remaining = 1.0 - steps.astype(jnp.float32) / self.episode_length
+        left = self.episode_length - steps.astype(jnp.float32)
+        remaining = left if self.time_feature == "remaining" else left / self.episode_length
         return jnp.concatenate([data.qpos, data.qvel, remaining[None]]).astype(jnp.float32)
 
     def _start_state(self, start: jax.Array) -> tuple[mjx.Data, jax.Array]:
@@ -326,7 +397,12 @@ class PointMaze(GoalEnv):
         return self._initial_state(rng_physics, goal)
 
     def reset_with_goal(self, rng: jax.Array, goal: jax.Array) -> State:
-        """Initial state pursuing `goal`, from a start cell kept away from it."""
-        data, obs = self._start_state(self.sample_start(rng, goal))
+        """Initial state pursuing `goal` (with `goal_noise`, a noisy copy of it kept out
+        of walls and clear of the start, as the authors' evaluator's goals), from a start
+        cell kept away from it."""
+        rng_start, rng_noise = jax.random.split(rng)
+        start = self.sample_start(rng_start, goal)
+        goal = self.perturb_goal(rng_noise, jnp.broadcast_to(goal, (SAMPLE_TRIES, 2)), start)
+        data, obs = self._start_state(start)
         state = self._initial_state(rng, goal)
         return state.replace(pipeline_state=data, obs=obs)

@@ -54,4 +54,4 @@ class UniformCurriculum(Curriculum):
     """The paper's baseline: every goal from the env's uniform goal distribution."""
 
     def propose(self, state, key, s0, policy, hp):
-        return state, self.env.sample_goal(key), {}
+        return state, self.env.sample_goal_for(key, s0), {}

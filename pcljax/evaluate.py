@@ -43,7 +43,8 @@ def rollout(env: GoalEnv, act: Act, policy: Any, goals: jax.Array, key: jax.Arra
 
     def step(carry, key):
         state, succeeded, finished, position = carry
-        action = act(policy, jnp.concatenate([state.obs, goals], axis=-1), key)
+        # the goal of the episode: the env may have perturbed the one asked for
+        action = act(policy, jnp.concatenate([state.obs, state.info["goal"]], axis=-1), key)
         state = jax.vmap(env.step)(state, action)
         succeeded = succeeded | (~finished & (state.info["success"] > 0))
         position = jnp.where(finished[:, None], position, env.achieved_goal(state.obs))

@@ -165,7 +165,8 @@ class PCLCurriculum(Curriculum):
         """M candidate goals from D: the env's uniform goal space, or the MDN."""
         M = self.config.num_samples
         uniform_key, model_key = jax.random.split(key)
-        uniform = jax.vmap(self.env.sample_goal)(jax.random.split(uniform_key, M))
+        uniform = jax.vmap(self.env.sample_goal_for, in_axes=(0, None))(
+            jax.random.split(uniform_key, M), s0)
         if self.config.candidates == "uniform":
             return uniform
         obs = jnp.broadcast_to(s0, (M,) + s0.shape)
@@ -196,7 +197,7 @@ class PCLCurriculum(Curriculum):
                                                              recent_valid), hpp)
         index = jax.random.categorical(pick_key, selection_logits(weights, mask))
         warm = state.outcome_count < c.warmup_episodes
-        goal = jnp.where(warm, self.env.sample_goal(warm_key), goals[index])
+        goal = jnp.where(warm, self.env.sample_goal_for(warm_key, s0), goals[index])
         R = state.recent_goals.shape[0]
         state = state._replace(
             previous_params=state.mdn.params,

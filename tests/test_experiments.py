@@ -36,6 +36,30 @@ def test_the_paper_setting_keeps_the_packaged_hyperparameters_and_defaults_drops
         experiments.experiment_config(name, "tuned", seeds=1)
 
 
+@pytest.mark.parametrize("name", list(experiments.EXPERIMENTS))
+def test_the_authors_setting_is_the_paper_setting_plus_the_authors_setup(name):
+    """Every experiment has a packaged `<name>-authors` config: the paper's exp_1 values
+    laid over the authors' setup (gSDE SAC, no HER, their env, their evaluator)."""
+    paper = experiments.experiment_config(name, "paper", seeds=1)
+    authors = experiments.experiment_config(name, "authors", seeds=1)
+    assert (authors.env, authors.curriculum, authors.sac.hidden, authors.sac.batch_size,
+            authors.sac.train_every, authors.pcl) == (
+        paper.env, paper.curriculum, paper.sac.hidden, paper.sac.batch_size,
+        paper.sac.train_every, paper.pcl)
+    assert authors.sac.exploration == "gsde" and authors.replay.her_ratio == 0
+    assert (authors.sac.gamma, authors.sac.init_temperature, authors.replay.capacity,
+            authors.sac.warmup_steps, authors.sac.warmup_action_repeat) == (
+        0.98, 1.0, 30000, 10000, 1)
+    assert authors.eval_policy == "exploring" and authors.env_options["eval_attempts"] == 1
+    if name.startswith("dc_motor"):
+        assert authors.env_options["dynamics"] == "gym_dcmotor"
+        assert authors.env_options["success_tolerance"] == 0.025
+        assert authors.sac.target_entropy == -1.0
+    else:
+        assert authors.env_options["goal_noise"] == 0.25
+        assert authors.sac.target_entropy == -2.0
+
+
 def test_first_reach_is_the_first_evaluation_at_the_level_per_seed():
     steps = np.array([5000, 10000, 15000])
     coverage = np.array([[0.1, 0.9, 0.0], [0.95, 0.2, 0.0], [0.3, 1.0, 0.89]])

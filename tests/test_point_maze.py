@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+import scipy.stats
 
 import envs
 from envs.maze_layouts import (
@@ -454,3 +455,69 @@ def test_maze_trains_end_to_end_and_draws_trajectories(tmp_path):
                                       np.repeat(goals, 3, axis=0), paths[0],
                                       report["success"][0].reshape(-1), tmp_path / "paths")
     assert all(path.stat().st_size > 0 for path in written)
+
+
+# ---------------------------------------------- the authors' maze wrapper's options
+@pytest.fixture(scope="module")
+def authors_maze():
+    return envs.make("point_maze/bidirectional", reward="dense", time_feature="remaining",
+                     goal_noise=0.25, goal_clearance="start")
+
+
+def test_authors_rewards_and_time_feature(authors_maze):
+    """Dense -(1 - exp(-d)) + 5 [d <= 0.45] (algosrl envadaptors.py:189-200), sparse 100
+    on success, and the raw steps left appended (envadaptors.py:298-300)."""
+    env = authors_maze
+    goal = jnp.array([1.0, 2.0])
+    for d in (0.3, 0.44, 0.46, 2.0):
+        obs = jnp.array([1.0 + d, 2.0, 0.0, 0.0, 5.0])
+        expected = -(1 - np.exp(-d)) + 5 * (d <= 0.45)
+        np.testing.assert_allclose(float(env.dense_reward(obs, obs, goal)), expected, rtol=1e-5)
+    state = env.reset(jax.random.key(0))
+    assert float(state.obs[4]) == env.episode_length
+    state = env.step(state, jnp.zeros(2))
+    assert float(state.obs[4]) == env.episode_length - 1
+    sparse = envs.make("point_maze/u", sparse_reward=100.0)
+    state = sparse.reset(jax.random.key(0))
+    at_goal = state.replace(pipeline_state=state.pipeline_state.replace(
+        qpos=state.info["goal"]))
+    stepped = sparse.step(at_goal, jnp.zeros(2))
+    assert float(stepped.reward) == 100.0 and float(stepped.done) == 1.0
+
+
+def test_goal_noise_matches_gymnasium_robotics_and_avoids_walls_and_start(authors_maze):
+    """Training goals: a goal cell's uniform point plus gymnasium-robotics' xy noise
+    (uniform +-0.25 s per axis, `add_xy_position_noise`), redrawn in a wall or within
+    0.5 s of the start position. Evaluation goals: the cell centre plus the same noise."""
+    env = authors_maze
+    starts = jax.vmap(env.sample_start)(jax.random.split(jax.random.key(1), 2000))
+    goals = jax.jit(jax.vmap(env.sample_goal))(jax.random.split(jax.random.key(2), 2000),
+                                               starts)
+    assert bool(jnp.all(env.is_free(goals)))
+    assert float(jnp.min(jnp.linalg.norm(goals - starts, axis=-1))) > 0.5
+    centre = env.goal_centres[0]
+    states = jax.jit(jax.vmap(env.reset_with_goal, in_axes=(0, None)))(
+        jax.random.split(jax.random.key(3), 4000), jnp.asarray(centre))
+    offsets = np.asarray(states.info["goal"]) - centre
+    assert np.abs(offsets).max() <= 0.25 + 1e-6
+    gymnasium = pytest.importorskip("gymnasium")
+    gymnasium_robotics = pytest.importorskip("gymnasium_robotics")
+    gymnasium.register_envs(gymnasium_robotics)
+    gym_env = gymnasium.make("PointMaze_UMaze-v3").unwrapped
+    gym_env.reset(seed=0)
+    theirs = np.array([gym_env.add_xy_position_noise(np.zeros(2)) for _ in range(4000)])
+    for axis in range(2):
+        assert scipy.stats.ks_2samp(offsets[:, axis], theirs[:, axis]).pvalue > 1e-3
+    # the policy sees the perturbed goal, which success is measured against
+    assert not np.allclose(offsets, 0)
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"reward": "shaped"}, "unknown reward"),
+    ({"time_feature": "clock"}, "time_feature"),
+    ({"goal_noise": 0.7}, "goal_noise"),
+    ({"goal_clearance": "far"}, "goal_clearance"),
+])
+def test_bad_wrapper_options_are_refused(options, message):
+    with pytest.raises(ValueError, match=message):
+        envs.make("point_maze/u", **options)

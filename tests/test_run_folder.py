@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from pcljax import io
 from pcljax.cli import app
-from pcljax.config import packaged_configs, resolve, to_toml
+from pcljax.config import ConfigError, packaged_configs, resolve, to_toml
 
 #: metric fields that are timings, not results
 TIMINGS = ("env_steps_per_s", "chunk_seconds")
@@ -303,6 +303,22 @@ def test_packaged_configs_resolve_and_print_back(runner, name, tmp_path):
     assert resolve(file) == config
 
 
+def test_extends_lays_a_file_over_others_and_refuses_cycles(tmp_path):
+    (tmp_path / "base.toml").write_text('steps = 2000\n[sac]\ntau = 0.02\nbatch_size = 64\n')
+    (tmp_path / "top.toml").write_text('extends = ["base.toml", "dc_motor-uniform"]\n'
+                                       '[sac]\nbatch_size = 32\n')
+    config = resolve(tmp_path / "top.toml")
+    # later bases and the file itself win, table by table
+    assert (config.steps, config.sac.tau, config.sac.batch_size) == (150_000, 0.02, 32)
+    assert config.sac.hidden == (388, 590, 628)  # from the packaged dc_motor-uniform
+    (tmp_path / "loop.toml").write_text('extends = "loop.toml"\n')
+    with pytest.raises(ConfigError, match="extends itself"):
+        resolve(tmp_path / "loop.toml")
+    (tmp_path / "bad.toml").write_text('extends = 3\n')
+    with pytest.raises(ConfigError, match="extends must be"):
+        resolve(tmp_path / "bad.toml")
+
+
 def test_config_show_applies_options_and_refuses_bad_ones(runner):
     shown = runner.invoke(app, ["config", "show", "--curriculum", "pcl", "--json",
                                 "--set", "sac.tau=0.02", "--vary", "pcl.q_lower=0.1,0.3"])
@@ -313,7 +329,7 @@ def test_config_show_applies_options_and_refuses_bad_ones(runner):
     refused(runner.invoke(app, ["config", "show", "--set", "sac.nope=1"]),
             "unknown config key 'sac.nope'")
     refused(runner.invoke(app, ["config", "show", "--config", "no-such-experiment"]),
-            "packaged configs: bidirectional-pcl")
+            "packaged configs: authors-dc_motor, authors-point_maze, bidirectional-pcl")
     refused(runner.invoke(app, ["config", "show", "--env", "moon_lander"]),
             "unknown environment 'moon_lander'")
     refused(runner.invoke(app, ["config", "show", "--num-envs", "3"]), "must be a multiple")
