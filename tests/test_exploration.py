@@ -152,3 +152,32 @@ def test_sb3_state_dependent_noise_distribution_agrees(gsde):
 def test_bad_exploration_settings_are_refused(override, message):
     with pytest.raises(ConfigError, match=message):
         resolve(overrides=[override])
+
+
+@pytest.mark.parametrize("every, redraws", [(None, [4, 6, 8, 10, 12, 14, 16]),
+                                            (3, [3, 6, 9, 12, 15])])
+def test_trainer_redraws_the_exploration_matrix_on_schedule(tiny_overrides, every, redraws):
+    """Unset: each env's matrix changes only at the SAC update calls (2 envs: every 2
+    iterations once learning starts at env step 8, iteration 4), as in the authors'
+    loop; N: every N iterations (env steps of each env)."""
+    from pcljax.trainer import make_train, run_keys, stack_hyperparameters
+
+    overrides = [*tiny_overrides, "sac.exploration=gsde", "sac.warmup_steps=8",
+                 "sac.batch_size=8", "sac.train_every=4", "num_envs=2", "eval_every=2",
+                 "env_options.dynamics=gym_dcmotor", "eval_policy=exploring"]
+    if every is not None:
+        overrides.append(f"sac.gsde_resample_every={every}")
+    config = resolve(overrides=overrides, steps=32, seeds=2)
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    state = trainer.init(run_keys(config), hp)
+    iteration = jax.jit(lambda s: trainer._iteration(s, hp)[0])
+    changed = []
+    for i in range(1, 17):
+        new = iteration(state)
+        if not np.array_equal(np.asarray(new.runs.exploration), np.asarray(state.runs.exploration)):
+            changed.append(i)
+        state = new
+    assert changed == redraws
+    matrices = np.asarray(state.runs.exploration)
+    assert matrices.shape == (2, 2, 32, 1) and not np.allclose(matrices[:, 0], matrices[:, 1])
