@@ -347,7 +347,7 @@ class PointMaze(GoalEnv):
         without noise, the first).
         """
         s = self.maze_size_scaling
-        rng_cell, rng_offset, rng_noise = jax.random.split(rng, 3)
+        rng_cell, rng_offset = jax.random.split(rng)
         cells = jax.random.randint(rng_cell, (SAMPLE_TRIES,), 0, len(self.goal_centres))
         offsets = jax.random.uniform(rng_offset, (SAMPLE_TRIES, 2), jnp.float32, -0.5 * s, 0.5 * s)
         goals = jnp.asarray(self.goal_centres)[cells] + offsets
@@ -359,7 +359,7 @@ class PointMaze(GoalEnv):
             avoid = self.cell_centre(jnp.reshape(jnp.asarray(start, jnp.float32), (1, 2)))
         if self.goal_noise == 0:
             return goals[self._first_apart(goals, avoid)]
-        return self.perturb_goal(rng_noise, goals, avoid)
+        return self.perturb_goal(jax.random.fold_in(rng, 1), goals, avoid)
 
     def sample_goal_for(self, rng: jax.Array, obs0: jax.Array) -> jax.Array:
         """A baseline goal for an episode starting at `obs0`: kept clear of its start
@@ -400,9 +400,9 @@ class PointMaze(GoalEnv):
         """Initial state pursuing `goal` (with `goal_noise`, a noisy copy of it kept out
         of walls and clear of the start, as the authors' evaluator's goals), from a start
         cell kept away from it."""
-        rng_start, rng_noise = jax.random.split(rng)
-        start = self.sample_start(rng_start, goal)
-        goal = self.perturb_goal(rng_noise, jnp.broadcast_to(goal, (SAMPLE_TRIES, 2)), start)
+        start = self.sample_start(rng, goal)
+        goal = self.perturb_goal(jax.random.fold_in(rng, 1),
+                                 jnp.broadcast_to(goal, (SAMPLE_TRIES, 2)), start)
         data, obs = self._start_state(start)
         state = self._initial_state(rng, goal)
         return state.replace(pipeline_state=data, obs=obs)

@@ -38,8 +38,8 @@ def rollout(env: GoalEnv, act: Act, policy: Any, goals: jax.Array, key: jax.Arra
     Returns success [N] (float 0/1: the episode ended by success before the time limit)
     and, with `record`, the achieved goals [T + 1, N, G] from the start state on, frozen
     once an episode has ended."""
-    reset_key, act_key = jax.random.split(key)
-    state = jax.vmap(env.reset_with_goal)(jax.random.split(reset_key, goals.shape[0]), goals)
+    state = jax.vmap(env.reset_with_goal)(jax.random.split(key, goals.shape[0]), goals)
+    act_key = jax.random.fold_in(key, 1)
 
     def step(carry, key):
         state, succeeded, finished, position = carry

@@ -304,7 +304,10 @@ class Trainer:
     # --------------------------------------------------------------------- init
     def _init_run(self, key: jax.Array, hp: dict) -> RunState:
         E = self.config.num_envs
-        sac_key, cur_key, reset_key, goal_key, noise_key, key = jax.random.split(key, 6)
+        sac_key, cur_key, reset_key, goal_key, key = jax.random.split(key, 5)
+        # folded in rather than split off, so the other streams stay those of earlier
+        # versions (a Gaussian policy's runs are reproduced exactly)
+        noise_key = jax.random.fold_in(key, 1)
         sac_state = self.sac.init(sac_key, hp["sac"])
         curriculum = self.curriculum.init(cur_key, hp)
         env_state = jax.vmap(self.env.reset)(jax.random.split(reset_key, E))
@@ -375,7 +378,7 @@ class Trainer:
     def _iteration(self, state: TrainState, hp: dict):
         runs, env_steps = state
         E = self.config.num_envs
-        keys = jax.vmap(lambda k: jax.random.split(k, 6))(runs.key)
+        keys = jax.vmap(lambda k: jax.random.split(k, 5))(runs.key)
         runs = runs._replace(key=keys[:, 0])
         random_phase = env_steps < self.config.sac.warmup_steps
         runs = jax.vmap(self._step_run, in_axes=(0, 0, None))(runs, keys[:, 1], random_phase)
@@ -400,7 +403,8 @@ class Trainer:
         redraw_now = train_now if every is None else iteration % every == 0
         runs = runs._replace(exploration=jax.vmap(
             self.sac.policy.redraw, in_axes=(0, 0, 0, None))(
-                runs.exploration, runs.sac.actor_params, keys[:, 5], redraw_now))
+                runs.exploration, runs.sac.actor_params,
+                jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys[:, 0], 1), redraw_now))
         runs, sac_metrics = self._maybe(train_now, train, runs)
         metrics = {"episode": episode, "sac": sac_metrics, "env_steps": env_steps,
                    "ran": {"sac": train_now}}
