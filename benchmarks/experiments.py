@@ -124,6 +124,8 @@ def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int
             final = np.round(records[-1]["coverage"], 3).tolist()
             print(f"{setting}/{name}: coverage {final} at env step {records[-1]['step']}, "
                   f"{wall:.0f} s", flush=True)
+            if not runner.finished(config, records):  # stopped (SIGTERM, Ctrl-C)
+                raise SystemExit(130)
 
 
 def run_parallel(args: argparse.Namespace) -> None:

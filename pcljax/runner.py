@@ -291,11 +291,12 @@ def finished(config: TrainConfig, records: list[dict]) -> bool:
 def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
                         attempts: int | None = None, seed: int = 0,
                         record: bool = False) -> dict:
-    """Evaluate the newest checkpoint of run folder `out` with the deterministic policy
-    of every run: `goals` [N, G] (default: the env's evaluation goals), `attempts` each
-    (default: the env's). Returns {"step", "goals" [N, G], "attempts", "success"
-    [K, N, attempts]} and, with `record`, "paths" [K, T + 1, N * attempts, G]
-    (achieved goals, goal-major like `eval_goal_set`)."""
+    """Evaluate the newest checkpoint of run folder `out` with the evaluation policy of
+    its config (`eval_policy`: deterministic by default) for every run: `goals` [N, G]
+    (default: the env's evaluation goals), `attempts` each (default: the env's).
+    Returns {"step", "goals" [N, G], "attempts", "success" [K, N, attempts]} and, with
+    `record`, "paths" [K, T + 1, N * attempts, G] (achieved goals, goal-major like
+    `eval_goal_set`)."""
     from pcljax.evaluate import eval_goal_set, rollout
 
     out = Path(out)
