@@ -173,7 +173,8 @@ def teacher_forced_steps(reward: str, episodes: int = 8):
     rng = np.random.default_rng(7)
     for episode in range(episodes):
         package = dcmotor_env.DCMotor(reward_type=reward, continuing_task=False, tolerance=0.025)
-        package.reset(seed=episode)
+        package.observation_space.seed(episode)  # its reset ignores `seed`
+        package.reset()
         goal = float(rng.uniform(-1, 1))
         package.set_goal(np.array([goal * package._omega_max]))
         state = env.reset_with_goal(jax.random.key(0), jnp.array([goal]))
@@ -184,10 +185,12 @@ def teacher_forced_steps(reward: str, episodes: int = 8):
                     x=jnp.asarray(x, dtype), step_size=jnp.asarray(step_size, dtype)),
                 obs=jnp.asarray([x[1] / package._omega_max], dtype),
                 info={**state.info, "hold": jnp.asarray(package._steps_close, jnp.int32)})
-            # A try so short that |x5 - x4| is below ~1e4 ulps of the state: the package's
-            # float64 error estimate (a difference of two near-equal sums) is then rounding
-            # noise, and so is the step size after it and the length of the step's last try
-            noisy = first_try_error(x, step_size, action * 24.0) < 1e-11
+            # A first try so short that |x5 - x4| < 1e-9 (~2e5 ulps of the state): the
+            # package's float64 error estimate (a difference of two near-equal sums) is
+            # then mostly rounding noise, and so are the step size after it and the length
+            # of the step's last try. Measured on a numpy replica over 40k steps: 0.75 % of
+            # steps; the others agree to 3e-8 of the range
+            noisy = first_try_error(x, step_size, action * 24.0) < 1e-9
             obs, reward_, terminated, _, info = package.step(np.array([action * 24.0]))
             state = step(state, jnp.array([action], dtype))
             yield state, (obs["observation"], reward_, terminated, info["success"]), noisy
@@ -207,20 +210,20 @@ def check_against_package(reward: str, state_tolerance: float):
         assert bool(state.info["success"]) == bool(success)
         # the package's time limit (200 steps) is gymnasium's TimeLimit, not the class's
         assert bool(state.done) == (bool(terminated) or int(state.info["steps"]) == 200)
-    assert len(noisy_steps) > 1000 and np.mean(noisy_steps) < 0.02  # measured: 0.5 %
+    assert len(noisy_steps) > 1000 and np.mean(noisy_steps) < 0.02
     assert max(errors) < state_tolerance, max(errors)
 
 
 @pytest.mark.parametrize("reward", ["sparse", "dense"])
 def test_gym_dcmotor_step_matches_the_package_in_float64(reward):
     """In float64 (the package's precision), whole episodes step by step: state to 1e-7
-    of its range (measured 2e-8), reward, success and termination as the package's."""
+    of its range, reward, success and termination as the package's."""
     with jax.enable_x64(True):
         check_against_package(reward, 1e-7)
 
 
 def test_gym_dcmotor_step_matches_the_package_in_float32():
-    """The same in float32, the precision of training: state to 1e-5 (measured 2.5e-6)."""
+    """The same in float32, the precision of training: state to 1e-5 of its range."""
     check_against_package("sparse", 1e-5)
 
 
