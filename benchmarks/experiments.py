@@ -1,4 +1,4 @@
-"""The paper's experiments: train each packaged experiment config under two settings
+"""The paper's experiments: train each packaged experiment config under three settings
 and report final coverage beside the paper's numbers.
 
     python -m benchmarks.experiments run --out experiments            # all, 150k steps
