@@ -242,9 +242,10 @@ class Trainer:
         if self.use_her:
             future = rb.future_index(replay, index, future_key)
             future_goal = env.achieved_goal(replay.next_obs[future.slot, future.env])
+            # lag 0 of the hold: the sampled transition itself (always stored)
             within = env.goal_reached(env.achieved_goal(batch["next_obs"]), future_goal)
-            reached = jnp.ones(goal.shape[0], bool)
-            for lag in range(env.success_hold):
+            reached = within
+            for lag in range(1, env.success_hold):
                 earlier, valid = rb.previous_index(replay, index, lag)
                 achieved = env.achieved_goal(replay.next_obs[earlier.slot, earlier.env])
                 reached = reached & valid & env.goal_reached(achieved, future_goal)
