@@ -30,7 +30,7 @@ RUNS_FILE = "runs.json"
 #: the package version and folder format that wrote the run
 VERSION_FILE = "pcljax.json"
 #: layout of run folders and checkpoints; a folder of another format is refused
-FOLDER_FORMAT = 3
+FOLDER_FORMAT = 4
 #: checkpoints kept: the newest and the one before it
 CHECKPOINTS_KEPT = 2
 

@@ -139,8 +139,8 @@ class PCLCurriculum(Curriculum):
 
     def diagnostics_template(self):
         zero = jnp.zeros((), jnp.float32)
-        return {"band_size": zero, "chosen_score": zero, "q_lower": zero, "q_upper": zero,
-                "proposed_by_model": zero}
+        return {"band_size": zero, "chosen_score": zero, "chosen_quantile": zero,
+                "q_lower": zero, "q_upper": zero, "proposed_by_model": zero}
 
     # ---------------------------------------------------------------- scoring
     def score(self, mdn_state: mdn_lib.MDNState, s0: jax.Array, goals: jax.Array,
@@ -208,6 +208,8 @@ class PCLCurriculum(Curriculum):
         info = {
             "band_size": jnp.sum(mask).astype(jnp.float32),
             "chosen_score": jnp.where(warm, jnp.nan, p[index]),
+            # where the chosen score sits among the candidates' scores (0 lowest, 1 highest)
+            "chosen_quantile": jnp.where(warm, jnp.nan, jnp.mean(log_p <= log_p[index])),
             "q_lower": state.q_lower,
             "q_upper": state.q_upper,
             "proposed_by_model": 1.0 - warm.astype(jnp.float32),

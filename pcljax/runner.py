@@ -45,14 +45,39 @@ def chosen_goals(summary: dict) -> list[list]:
     return [goals[:, k][mask[:, k]].round(5).tolist() for k in range(goals.shape[1])]
 
 
+#: the per-episode fields of `goal_outcomes`, in order
+GOAL_OUTCOME_FIELDS = ("score", "quantile", "success")
+
+
+def goal_outcomes(summary: dict) -> list[list] | None:
+    """Per run, [score, quantile, success] of every episode that ended in the chunk whose
+    goal the curriculum's model chose (PCL after its warm-up; None for a curriculum
+    without scores): the data of the difficulty-signal report."""
+    ended = summary["ended_goal"]
+    if "chosen_score" not in ended:
+        return None
+    score = np.asarray(ended["chosen_score"])  # [I, K, E]
+    quantile = np.asarray(ended["chosen_quantile"])
+    success = np.asarray(summary["ended_success"])
+    valid = np.asarray(summary["chosen_mask"]) & np.isfinite(score)
+    return [np.stack([score[:, k][valid[:, k]].astype(float).round(7),
+                      quantile[:, k][valid[:, k]].astype(float).round(4),
+                      success[:, k][valid[:, k]].astype(float)], axis=1).tolist()
+            for k in range(score.shape[1])]
+
+
 def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict:
     """The JSON record of one chunk's summaries (NaN as null, one value per run)."""
     record = {"step": step, "env_steps_per_s": steps / seconds, "chunk_seconds": seconds}
     for name, value in summary.items():
-        if name in ("chosen_goals", "chosen_mask", "first_nonfinite"):
+        if name in ("chosen_goals", "chosen_mask", "first_nonfinite", "ended_goal",
+                    "ended_success"):
             continue
         record[name] = io.to_jsonable(value)
     record["chosen_goals"] = chosen_goals(summary)
+    outcomes = goal_outcomes(summary)
+    if outcomes is not None:
+        record["goal_outcomes"] = outcomes
     return record
 
 
@@ -106,7 +131,7 @@ class TensorBoard:
     def log(self, record: dict) -> None:
         scalars = {f"coverage/run{run}": value for run, value in enumerate(record["coverage"])}
         for name, value in record.items():
-            if name not in ("step", "chosen_goals"):
+            if name not in ("step", "chosen_goals", "goal_outcomes"):
                 values = np.asarray(value if value is not None else np.nan, dtype=float)
                 finite = values[np.isfinite(values)]
                 key = name if values.ndim == 0 else f"{name}/mean"

@@ -54,6 +54,9 @@ class RunState(NamedTuple):
     warmup_action: jax.Array  # [E, A]
     #: the behaviour policy's noise state (gSDE: an exploration matrix per env)
     exploration: Any
+    #: the curriculum's diagnostics of each env's current goal, as it was chosen (PCL: its
+    #: score and quantile), reported beside that episode's outcome when it ends
+    goal_diagnostics: dict  # [E] each
 
 
 class TrainState(NamedTuple):
@@ -312,14 +315,14 @@ class Trainer:
         sac_state = self.sac.init(sac_key, hp["sac"])
         curriculum = self.curriculum.init(cur_key, hp)
         env_state = jax.vmap(self.env.reset)(jax.random.split(reset_key, E))
-        curriculum, (goals, _) = self._choose_goals(
+        curriculum, (goals, goal_diagnostics) = self._choose_goals(
             curriculum, goal_key, env_state.obs, jnp.ones(E, bool), sac_state.actor_params, hp)
         env_state = jax.vmap(self.env.set_goal)(env_state, goals)
         replay = rb.init(self.capacity_per_env, E, self.obs_size, self.env.action_size,
                          self.env.goal_size)
         exploration = self.sac.policy.init_exploration(noise_key, sac_state.actor_params, E)
         return RunState(env_state, sac_state, replay, curriculum, key, jnp.zeros(E),
-                        jnp.zeros((E, self.env.action_size)), exploration)
+                        jnp.zeros((E, self.env.action_size)), exploration, goal_diagnostics)
 
     def init(self, keys: jax.Array, hp: dict) -> TrainState:
         """K fresh runs from K keys and hyperparameters with a leading axis K
@@ -368,11 +371,12 @@ class Trainer:
             curriculum, goal_key, fresh.obs, done, run.sac.actor_params, hp)
         fresh = jax.vmap(self.env.set_goal)(fresh, goals)
         episode = {"done": done, "success": success, "return": run.episode_return,
-                   "goal": goals, "curriculum": info}
+                   "goal": goals, "curriculum": info, "ended_goal": run.goal_diagnostics}
         run = run._replace(
             env_state=where_tree(done, fresh, run.env_state),
             curriculum=curriculum,
             episode_return=jnp.where(done, 0.0, run.episode_return),
+            goal_diagnostics=where_tree(done, info, run.goal_diagnostics),
         )
         return run, episode
 
@@ -508,6 +512,9 @@ def summarise(trace: dict, success: jax.Array) -> dict:
             counted, axis=(0, 2))
     summary["chosen_goals"] = episode["goal"]  # [I, K, E, G], valid where done
     summary["chosen_mask"] = episode["done"]
+    # each finished episode's outcome beside the diagnostics its goal was chosen with
+    summary["ended_goal"] = episode["ended_goal"]  # {name: [I, K, E]}, valid where done
+    summary["ended_success"] = episode["success"]
     return summary
 
 

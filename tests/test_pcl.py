@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pcljax import pcl
+from pcljax import pcl, runner
 from pcljax.config import resolve
 from pcljax.trainer import make_train, stack_hyperparameters
 
@@ -131,3 +131,36 @@ def test_chosen_goals_stay_in_the_goal_space(pcl_run):
     _, _, metrics = pcl_run
     goals = metrics["chosen_goals"][metrics["chosen_mask"]]
     assert goals.size > 0 and goals.min() >= -1 and goals.max() <= 1
+
+
+def test_each_ended_episode_reports_the_score_its_goal_was_chosen_with(tiny_overrides):
+    """The goals pending at the end of one chunk end in the next: their first ended
+    record per env carries exactly the score and quantile they were chosen with, and a
+    static band holds every chosen quantile."""
+    config = resolve(
+        overrides=tiny_overrides + ["pcl.mdn.hidden=[16]", "pcl.num_samples=64",
+                                    "pcl.warmup_episodes=2", "pcl.mdn.batch_size=32",
+                                    "pcl.q_lower=0.25", "pcl.q_upper=0.75"],
+        curriculum="pcl", steps=1200, seeds=2)
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    chunk = jax.jit(trainer.chunk, static_argnums=2)
+    state = trainer.init(jax.vmap(jax.random.key)(jnp.array([0, 1])), hp)
+    state, _ = chunk(state, hp, 300)
+    pending = jax.device_get(state.runs.goal_diagnostics)
+    state, summary = jax.device_get(chunk(state, hp, 300))
+    done = summary["chosen_mask"]  # [I, K, E]
+    ended = summary["ended_goal"]
+    checked = 0
+    for k, e in np.argwhere(done.any(axis=0)):
+        first = np.argmax(done[:, k, e])
+        for name in ("chosen_score", "chosen_quantile"):
+            np.testing.assert_array_equal(ended[name][first, k, e], pending[name][k, e])
+        checked += np.isfinite(pending["chosen_score"][k, e])
+    assert checked > 0
+    outcomes = runner.goal_outcomes(summary)
+    assert len(outcomes) == 2 and sum(map(len, outcomes)) > 0
+    for run_outcomes in outcomes:
+        score, quantile, success = np.asarray(run_outcomes).T
+        assert np.all((score > 0) & (score <= 1)) and set(success) <= {0.0, 1.0}
+        assert np.all((quantile >= 0.25) & (quantile <= 0.75 + 1 / 64))
