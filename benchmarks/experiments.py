@@ -6,6 +6,11 @@ and report final coverage beside the paper's numbers.
         --settings defaults --seeds 5
     python -m benchmarks.experiments report experiments --figures docs/figures
 
+`report` prints per setting: final coverage per seed; over seeds, the mean and IQM with
+95% stratified-bootstrap intervals, the best 3 of N seeds, and P(experiment > the
+uniform curriculum of its task); and for PCL runs, how well the MDN's score told
+success from failure (`pcljax.stats`; the `stats` extra).
+
 Settings:
   paper     the packaged config as it is: the hyperparameters of exp_1 of the paper's
             appendix table (the first of its three best runs)
@@ -179,9 +184,83 @@ def summarise(folder: Path) -> dict:
             "wall_s": record.get("wall_s"), "device": record.get("machine", {}).get("device")}
 
 
-def report(out: Path, figures: Path | None) -> str:
-    """Markdown tables (one per setting) of the run folders under `out`, beside the
-    paper's numbers; coverage figures per task group into `figures`."""
+def uniform_of(name: str) -> str:
+    """The uniform-curriculum experiment of `name`'s task group."""
+    return next(n for n, group in EXPERIMENTS.items()
+                if group == EXPERIMENTS[name] and n.endswith("-uniform"))
+
+
+def common_final(a: Path, b: Path) -> tuple[int, np.ndarray, np.ndarray]:
+    """(step, coverage of a's seeds, of b's seeds) at the last evaluation both reached."""
+    from pcljax import plots
+
+    (steps_a, cov_a), (steps_b, cov_b) = plots.coverage_curves(a), plots.coverage_curves(b)
+    step = min(steps_a[-1], steps_b[-1])
+    return int(step), cov_a[steps_a == step][0], cov_b[steps_b == step][0]
+
+
+def statistics_tables(folders: dict[str, Path]) -> list[str]:
+    """Markdown: final coverage over seeds with 95% intervals and best 3 of N, then
+    P(experiment > its task's uniform curriculum)."""
+    from pcljax import stats
+
+    lines = ["| task | experiment | seeds | steps | mean [95% CI] | IQM [95% CI] | best 3 of N "
+             "| paper |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, folder in folders.items():
+        row = summarise(folder)
+        final = np.asarray(row["final"])
+        best = stats.best_of(final)
+        lines.append(
+            f"| {EXPERIMENTS[name]} | {name} | {final.size} | {row['steps'] // 1000}k | "
+            f"{stats.aggregate(final, 'mean')} | {stats.aggregate(final, 'iqm')} | "
+            f"{' / '.join(f'{c:.2f}' for c in best)} (mean {best.mean():.3f}) | "
+            f"{PAPER[name]} |")
+    pairs = [(name, uniform_of(name)) for name in folders
+             if not name.endswith("-uniform") and uniform_of(name) in folders]
+    if pairs:
+        lines += ["", "| task | experiment | vs | at step | P(experiment > uniform) [95% CI] |",
+                  "| --- | --- | --- | --- | --- |"]
+        for name, baseline in pairs:
+            step, x, y = common_final(folders[name], folders[baseline])
+            lines.append(f"| {EXPERIMENTS[name]} | {name} | {baseline} | {step // 1000}k | "
+                         f"{stats.probability_of_improvement(x, y)} |")
+    return lines
+
+
+def signal_table(folders: dict[str, Path]) -> list[str]:
+    """Markdown: how well PCL's score told success from failure (`stats.signal_report`)."""
+    from pcljax import stats
+
+    reports = {name: stats.signal_report(stats.goal_outcomes(folder))
+               for name, folder in folders.items() if "-pcl" in name}
+    reports = {name: r for name, r in reports.items() if r["episodes"]}
+    if not reports:
+        return []
+    bins = next(iter(reports.values()))["by_quantile"]
+    lines = ["| experiment | scored episodes | success rate | AUC of score, mean over seeds "
+             "[95% CI] | AUC of quantile | Spearman (pooled) | success by quantile: "
+             + " / ".join(f"{b['low']:.1f}-{b['high']:.1f}" for b in bins)
+             + " | AUC by third of training |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+
+    def rate(row):
+        return "-" if not row["episodes"] else f"{row['success_rate']:.2f} ({row['episodes']})"
+
+    for name, r in reports.items():
+        aucs = [f"{r[key]} ({r[key + '_runs']} seeds)" if r[key] is not None else "-"
+                for key in ("auc_score", "auc_quantile")]
+        stages = " / ".join(f"{s['auc_score']:.2f}" for s in r["stages"])
+        lines.append(f"| {name} | {r['episodes']} | {r['success_rate']:.3f} | {aucs[0]} | "
+                     f"{aucs[1]} | {r['rank_correlation']:.3f} | "
+                     f"{' / '.join(rate(b) for b in r['by_quantile'])} | {stages} |")
+    return lines
+
+
+def report(out: Path, figures: Path | None, intervals: bool = True) -> str:
+    """Markdown tables (one set per setting) of the run folders under `out`, beside the
+    paper's numbers: per seed, then (`intervals`, the stats extra) over seeds with 95%
+    intervals, P(improvement) and PCL's difficulty signal; coverage figures per task
+    group into `figures` (with `intervals`, IQM curves with bands too)."""
     from pcljax import plots
 
     lines = []
@@ -206,6 +285,14 @@ def report(out: Path, figures: Path | None) -> str:
                 f"{reach} | {row['steps'] // 1000}k | {wall} | "
                 f"{row['device'] or ''} |")
         lines.append("")
+        several = {n: f for n, f in folders.items() if len(summarise(f)["final"]) >= 2}
+        if intervals and several:
+            lines += [*statistics_tables(several), ""]
+            signal = signal_table(several)
+            if signal:
+                lines += ["PCL's difficulty signal (each scored episode's goal score and "
+                          "its quantile among the candidates, against the episode's "
+                          "outcome):", "", *signal, ""]
         if figures is not None:
             for group in dict.fromkeys(EXPERIMENTS.values()):
                 runs = [f for n, f in folders.items() if EXPERIMENTS[n] == group]
@@ -213,6 +300,8 @@ def report(out: Path, figures: Path | None) -> str:
                     target = figures / f"{setting}-{group.lower().replace(' ', '-')}"
                     target.mkdir(parents=True, exist_ok=True)
                     plots.plot_coverage(runs, target, per_seed=False)
+                    if intervals and all(f in several.values() for f in runs):
+                        plots.plot_coverage_intervals(runs, target)
     return "\n".join(lines)
 
 
@@ -232,13 +321,15 @@ def main() -> None:
     show = commands.add_parser("report", help="markdown tables and figures")
     show.add_argument("folder", type=Path, help="the --out folder of `run`")
     show.add_argument("--figures", type=Path, help="folder for the coverage figures")
+    show.add_argument("--no-intervals", dest="intervals", action="store_false",
+                      help="per-seed tables only (no rliable statistics)")
     args = parser.parse_args()
     if args.command == "run" and args.parallel:
         run_parallel(args)
     elif args.command == "run":
         run_experiments(args.out, args.only, args.settings, args.seeds, args.steps)
     else:
-        print(report(args.folder, args.figures))
+        print(report(args.folder, args.figures, args.intervals))
 
 
 if __name__ == "__main__":

@@ -320,6 +320,9 @@ def plot(
     runs: Annotated[list[Path], typer.Argument(help="Run folders to draw (overlaid).")],
     out: Annotated[Path | None, typer.Option(help="Folder for the figures (default: the "
                                              "first run folder).")] = None,
+    intervals: Annotated[bool, typer.Option(
+        "--intervals", help="Also draw IQM coverage over each folder's seeds with 95% "
+        "bootstrap bands (coverage-iqm; needs 2+ seeds and the stats extra).")] = False,
 ) -> None:
     """Draw coverage curves (runs overlaid) and each run's chosen goals, PNG and PDF."""
     from pcljax import io, plots
@@ -336,6 +339,11 @@ def plot(
     folder = out or runs[0]
     folder.mkdir(parents=True, exist_ok=True)
     written = plots.plot_coverage(runs, folder)
+    if intervals:
+        try:
+            written += plots.plot_coverage_intervals(runs, folder)
+        except (ImportError, ValueError) as error:
+            fail(str(error))
     for index, run in enumerate(runs):
         # with --out, every run's goal figure goes there, named after the run
         stem = run / "goals" if out is None else out / f"{index}-{run.name}-goals"

@@ -75,6 +75,31 @@ def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Pa
     return save(fig, out / "coverage")
 
 
+def plot_coverage_intervals(runs: list[Path], out: Path) -> list[Path]:
+    """Sample-efficiency curves: each run's (or variant's) IQM coverage over its seeds
+    against env steps, with the 95% stratified-bootstrap band (`pcljax.stats`; the
+    `stats` extra). Saved as `out`/coverage-iqm.png/.pdf."""
+    from pcljax import stats
+
+    fig = Figure(figsize=(6.4, 4))
+    ax = fig.subplots()
+    groups = [group for run in runs for group in coverage_groups(run)]
+    colors = itertools.cycle(matplotlib.rcParams["axes.prop_cycle"].by_key()["color"])
+    for color, (label, steps, coverage) in zip(colors, groups, strict=False):
+        if coverage.shape[1] < 2:
+            raise ValueError(f"{label}: intervals need at least 2 seeds")
+        iqm, band = stats.iqm_curve(coverage)
+        ax.plot(steps, iqm, color=color, label=f"{label} ({coverage.shape[1]} seeds)")
+        ax.fill_between(steps, band[0], band[1], color=color, alpha=0.2)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("coverage: IQM over seeds, 95% CI")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save(fig, out / "coverage-iqm")
+
+
 def chosen_goals(run: Path) -> np.ndarray:
     """Every goal chosen at an episode start over the run folder, all its runs (seeds
     and `vary` combinations) pooled: [N, G]."""

@@ -1,0 +1,88 @@
+"""The statistics of the reports on synthetic scores with known answers."""
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from pcljax import stats
+
+pytest.importorskip("rliable")
+
+
+def test_identical_distributions_improve_with_probability_one_half():
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=40), rng.normal(size=40)
+    estimate = stats.probability_of_improvement(x, y, reps=2000)
+    assert 0.35 < estimate.value < 0.65
+    assert estimate.low < 0.5 < estimate.high
+
+
+def test_a_shifted_distribution_improves_with_probability_one():
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=20) + 10, rng.normal(size=20)
+    estimate = stats.probability_of_improvement(x, y, reps=2000)
+    assert estimate.value == 1.0 and estimate.low == 1.0
+
+
+def test_probability_of_improvement_counts_ties_half():
+    # every pair of (1, 0) vs (0, 0): one win, one tie per x run -> 0.5 * (1 + 0.5 + ...)
+    assert stats.probability_of_improvement([1, 0], [0, 0], reps=200).value == pytest.approx(
+        (1 + 1 + 0.5 + 0.5) / 4)
+
+
+def test_iqm_and_mean_against_scipy_with_intervals_that_cover_them():
+    rng = np.random.default_rng(2)
+    scores = rng.uniform(size=16)
+    iqm = stats.aggregate(scores, "iqm", reps=2000)
+    mean = stats.aggregate(scores, "mean", reps=2000)
+    assert iqm.value == pytest.approx(scipy.stats.trim_mean(scores, 0.25))
+    assert mean.value == pytest.approx(scores.mean())
+    for estimate in (iqm, mean):
+        assert estimate.low < estimate.value < estimate.high
+    # the percentile interval of the mean is about the normal one (+-1.96 sd/sqrt n)
+    half = 1.96 * scores.std() / np.sqrt(scores.size)
+    assert mean.high - mean.low == pytest.approx(2 * half, rel=0.25)
+
+
+def test_iqm_curve_per_step():
+    rng = np.random.default_rng(3)
+    coverage = rng.uniform(size=(5, 12)) + np.arange(5)[:, None]
+    iqm, band = stats.iqm_curve(coverage, reps=300)
+    np.testing.assert_allclose(iqm, scipy.stats.trim_mean(coverage, 0.25, axis=1))
+    assert band.shape == (2, 5) and np.all(band[0] <= iqm) and np.all(iqm <= band[1])
+
+
+def test_bad_scores_are_refused():
+    with pytest.raises(ValueError, match="at least 2"):
+        stats.aggregate([0.5])
+    with pytest.raises(ValueError, match="finite"):
+        stats.aggregate([0.5, np.nan])
+    with pytest.raises(ValueError, match="statistic"):
+        stats.aggregate([0.5, 0.2], "median")
+
+
+def test_best_of_three():
+    np.testing.assert_array_equal(stats.best_of([0.1, 0.9, 0.3, 0.7, 0.5]), [0.9, 0.7, 0.5])
+
+
+def test_roc_auc_and_rank_correlation_on_hand_made_episodes():
+    score = [0.1, 0.2, 0.3, 0.4]
+    assert stats.roc_auc(score, [0, 0, 1, 1]) == 1.0
+    assert stats.roc_auc(score, [1, 1, 0, 0]) == 0.0
+    # successes at 0.2 and 0.4 against failures at 0.1 and 0.3: 3 of 4 pairs ordered
+    assert stats.roc_auc(score, [0, 1, 0, 1]) == 0.75
+    assert stats.roc_auc([0.5, 0.5], [0, 1]) == 0.5
+    assert np.isnan(stats.roc_auc(score, [1, 1, 1, 1]))
+    assert stats.rank_correlation(score, [0, 0, 1, 1]) == pytest.approx(
+        scipy.stats.pearsonr([1, 2, 3, 4], [0, 0, 1, 1]).statistic)
+    assert np.isnan(stats.rank_correlation(score, [0, 0, 0, 0]))
+
+
+def test_success_by_bin_on_a_hand_made_log():
+    position = [0.05, 0.15, 0.5, 0.55, 0.59, 0.95, 1.0]
+    outcome = [0, 1, 1, 1, 0, 1, 1]
+    rows = stats.success_by_bin(position, outcome, edges=(0, 0.2, 0.6, 1.0))
+    assert [r["episodes"] for r in rows] == [2, 3, 2]
+    np.testing.assert_allclose([r["success_rate"] for r in rows], [0.5, 2 / 3, 1.0])
+    empty = stats.success_by_bin([0.1], [1], edges=(0, 0.5, 1))
+    assert empty[1]["episodes"] == 0 and np.isnan(empty[1]["success_rate"])
