@@ -1,5 +1,7 @@
 """The statistics of the reports on synthetic scores with known answers."""
 
+import json
+
 import numpy as np
 import pytest
 import scipy.stats
@@ -86,3 +88,30 @@ def test_success_by_bin_on_a_hand_made_log():
     np.testing.assert_allclose([r["success_rate"] for r in rows], [0.5, 2 / 3, 1.0])
     empty = stats.success_by_bin([0.1], [1], edges=(0, 0.5, 1))
     assert empty[1]["episodes"] == 0 and np.isnan(empty[1]["success_rate"])
+
+
+def test_signal_report_on_a_hand_made_log(tmp_path):
+    # two runs, two chunks; run 0's successes all score higher than its failures
+    records = [
+        {"step": 100, "goal_outcomes": [[[0.9, 0.9, 1], [0.1, 0.1, 0]],
+                                        [[0.5, 0.5, 1], [0.6, 0.7, 0]]]},
+        {"step": 200, "goal_outcomes": [[[0.8, 0.75, 1], [0.2, 0.3, 0]],
+                                        [[0.4, 0.3, 0], [0.7, 0.9, 1]]]},
+        {"step": 300},  # a record without scored episodes (e.g. a uniform run's)
+    ]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    outcomes = stats.goal_outcomes(tmp_path)
+    assert [o.shape for o in outcomes] == [(4, 4), (4, 4)]
+    np.testing.assert_array_equal(outcomes[0][:, 0], [100, 100, 200, 200])
+    report = stats.signal_report(outcomes, stages=2)
+    assert report["episodes"] == 8 and report["success_rate"] == 0.5
+    # run 0: AUC 1; run 1: successes 0.5, 0.7 vs failures 0.6, 0.4 -> 3 of 4 pairs
+    assert report["auc_score"].value == pytest.approx((1 + 0.75) / 2)
+    assert report["auc_score_runs"] == 2
+    by_quantile = {(b["low"], b["high"]): b for b in report["by_quantile"]}
+    assert by_quantile[(0.0, 0.2)]["episodes"] == 1
+    assert by_quantile[(0.0, 0.2)]["success_rate"] == 0.0
+    assert by_quantile[(0.8, 1.0)]["episodes"] == 2
+    assert by_quantile[(0.8, 1.0)]["success_rate"] == 1.0
+    assert [s["episodes"] for s in report["stages"]] == [4, 4]
+    assert stats.signal_report([]) == {"episodes": 0}
