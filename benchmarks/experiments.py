@@ -21,6 +21,9 @@ Settings:
             trained as the authors' public code trains them (their motor / maze wrapper,
             SB3 SAC with gSDE, no HER, their evaluator; README "The authors' setting")
 
+`report` pools OUT/<setting>/<name> with OUT/<setting>-<anything>/<name>: further seeds
+of an experiment trained later (`run --first-seed`) count as its own.
+
 `run` writes one run folder per (setting, experiment) under OUT/<setting>/<name>, plus
 `experiment.json` there (wall time, machine). A complete folder is skipped and one with a
 checkpoint is resumed, so an interrupted `run` continues where it stopped. Start one
@@ -36,6 +39,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -75,9 +79,11 @@ PAPER = {
 RECORD = "experiment.json"
 
 
-def experiment_config(name: str, setting: str, seeds: int, steps: int | None = None):
-    """The TrainConfig of experiment `name` under `setting`, with `seeds` seeds (and
-    `steps` env steps per run instead of the experiment's, if given)."""
+def experiment_config(name: str, setting: str, seeds: int, steps: int | None = None,
+                      first_seed: int = 0):
+    """The TrainConfig of experiment `name` under `setting`, with `seeds` seeds from
+    `first_seed` on (and `steps` env steps per run instead of the experiment's, if
+    given)."""
     from pcljax.config import from_dict, get, load_file, validate
 
     if setting not in SETTINGS:
@@ -91,14 +97,14 @@ def experiment_config(name: str, setting: str, seeds: int, steps: int | None = N
             for section in sections:
                 node = node.setdefault(section, {})
             node[key] = get(packaged, dotted)
-    data["seeds"] = seeds
+    data["seeds"], data["seed"] = seeds, first_seed
     if steps is not None:
         data["steps"] = steps
     return validate(from_dict(data))
 
 
 def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int,
-                    steps: int | None) -> None:
+                    steps: int | None, first_seed: int = 0) -> None:
     """Train each (setting, experiment) into OUT/<setting>/<name>, skipping complete
     folders and resuming ones with a checkpoint."""
     from benchmarks.measure import machine
@@ -107,7 +113,7 @@ def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int
     for setting in settings:
         for name in names:
             folder = out / setting / name
-            config = experiment_config(name, setting, seeds, steps)
+            config = experiment_config(name, setting, seeds, steps, first_seed)
             record_file = folder / RECORD
             previous = json.loads(record_file.read_text()) if record_file.exists() else {}
             t0 = time.perf_counter()
@@ -149,7 +155,7 @@ def run_parallel(args: argparse.Namespace) -> None:
             for name in args.only:
                 command = [sys.executable, "-m", "benchmarks.experiments", "run", "--out",
                            str(args.out), "--only", name, "--settings", setting, "--seeds",
-                           str(args.seeds),
+                           str(args.seeds), "--first-seed", str(args.first_seed),
                            *(["--steps", str(args.steps)] if args.steps else [])]
                 log = args.out / setting / f"{name}.log"
                 log.parent.mkdir(parents=True, exist_ok=True)
@@ -169,19 +175,54 @@ def first_reach(steps: np.ndarray, coverage: np.ndarray, level: float) -> list:
     return [int(steps[np.argmax(column)]) if column.any() else None for column in reached.T]
 
 
-def summarise(folder: Path) -> dict:
-    """One report row of a run folder: final coverage per seed and its statistics, each
-    seed's best evaluation, the first step each seed reached 0.9, wall time and device."""
-    from pcljax import plots
+class Pooled(NamedTuple):
+    """An experiment's seeds pooled over the run folders that trained them."""
 
-    steps, coverage = plots.coverage_curves(folder)
+    folders: list[Path]
+    steps: np.ndarray  # [N], the evaluations every folder reached
+    coverage: np.ndarray  # [N, seeds]
+    seeds: list[int]
+
+
+def pool(folders: list[Path]) -> Pooled:
+    """Pool run folders of one experiment that differ only in their seeds (further
+    seeds trained later, in OUT/<setting>-<anything>/<name>), up to the evaluations all
+    of them reached; refuses other differences and a seed trained twice."""
+    from pcljax import io, plots
+
+    def identity(folder):
+        config = json.loads((folder / io.CONFIG_FILE).read_text())
+        return {k: v for k, v in config.items() if k not in ("seed", "seeds")}
+
+    curves, seeds = [plots.coverage_curves(f) for f in folders], []
+    for folder in folders:
+        if identity(folder) != identity(folders[0]):
+            raise ValueError(f"{folder} and {folders[0]} differ in more than their seeds")
+        seeds += [entry["seed"] for entry in io.read_runs(folder)]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"a seed is trained twice in {', '.join(map(str, folders))}")
+    length = min(len(steps) for steps, _ in curves)
+    steps = curves[0][0][:length]
+    if any(not np.array_equal(s[:length], steps) for s, _ in curves):
+        raise ValueError(f"{', '.join(map(str, folders))} evaluate at different steps")
+    return Pooled(folders, steps, np.concatenate([c[:length] for _, c in curves], axis=1),
+                  seeds)
+
+
+def summarise(experiment: Pooled) -> dict:
+    """One report row of an experiment: final coverage per seed and its statistics, each
+    seed's best evaluation, the first step each seed reached 0.9, wall time and device."""
+    steps, coverage = experiment.steps, experiment.coverage
     final = coverage[-1]
-    record = json.loads((folder / RECORD).read_text()) if (folder / RECORD).exists() else {}
-    reach = first_reach(steps, coverage, 0.9)
+    records = [json.loads((f / RECORD).read_text()) for f in experiment.folders
+               if (f / RECORD).exists()]
+    devices = dict.fromkeys(r.get("machine", {}).get("device") for r in records)
     return {"final": final.round(3).tolist(), "mean": float(final.mean()),
             "best": coverage.max(axis=0).round(3).tolist(),
-            "std": float(final.std()), "steps": int(steps[-1]), "reach_0.9": reach,
-            "wall_s": record.get("wall_s"), "device": record.get("machine", {}).get("device")}
+            "std": float(final.std()), "steps": int(steps[-1]),
+            "reach_0.9": first_reach(steps, coverage, 0.9),
+            "wall_s": sum(r["wall_s"] for r in records) if records else None,
+            "device": ", ".join(d for d in devices if d) or None}
 
 
 def uniform_of(name: str) -> str:
@@ -190,49 +231,47 @@ def uniform_of(name: str) -> str:
                 if group == EXPERIMENTS[name] and n.endswith("-uniform"))
 
 
-def common_final(a: Path, b: Path) -> tuple[int, np.ndarray, np.ndarray]:
+def common_final(a: Pooled, b: Pooled) -> tuple[int, np.ndarray, np.ndarray]:
     """(step, coverage of a's seeds, of b's seeds) at the last evaluation both reached."""
-    from pcljax import plots
-
-    (steps_a, cov_a), (steps_b, cov_b) = plots.coverage_curves(a), plots.coverage_curves(b)
-    step = min(steps_a[-1], steps_b[-1])
-    return int(step), cov_a[steps_a == step][0], cov_b[steps_b == step][0]
+    step = min(a.steps[-1], b.steps[-1])
+    return int(step), a.coverage[a.steps == step][0], b.coverage[b.steps == step][0]
 
 
-def statistics_tables(folders: dict[str, Path]) -> list[str]:
+def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
     """Markdown: final coverage over seeds with 95% intervals and best 3 of N, then
     P(experiment > its task's uniform curriculum)."""
     from pcljax import stats
 
     lines = ["| task | experiment | seeds | steps | mean [95% CI] | IQM [95% CI] | best 3 of N "
              "| paper |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for name, folder in folders.items():
-        row = summarise(folder)
-        final = np.asarray(row["final"])
+    for name, experiment in experiments.items():
+        final = experiment.coverage[-1]
         best = stats.best_of(final)
         lines.append(
-            f"| {EXPERIMENTS[name]} | {name} | {final.size} | {row['steps'] // 1000}k | "
-            f"{stats.aggregate(final, 'mean')} | {stats.aggregate(final, 'iqm')} | "
+            f"| {EXPERIMENTS[name]} | {name} | {final.size} | "
+            f"{int(experiment.steps[-1]) // 1000}k | {stats.aggregate(final, 'mean')} | "
+            f"{stats.aggregate(final, 'iqm')} | "
             f"{' / '.join(f'{c:.2f}' for c in best)} (mean {best.mean():.3f}) | "
             f"{PAPER[name]} |")
-    pairs = [(name, uniform_of(name)) for name in folders
-             if not name.endswith("-uniform") and uniform_of(name) in folders]
+    pairs = [(name, uniform_of(name)) for name in experiments
+             if not name.endswith("-uniform") and uniform_of(name) in experiments]
     if pairs:
         lines += ["", "| task | experiment | vs | at step | P(experiment > uniform) [95% CI] |",
                   "| --- | --- | --- | --- | --- |"]
         for name, baseline in pairs:
-            step, x, y = common_final(folders[name], folders[baseline])
+            step, x, y = common_final(experiments[name], experiments[baseline])
             lines.append(f"| {EXPERIMENTS[name]} | {name} | {baseline} | {step // 1000}k | "
                          f"{stats.probability_of_improvement(x, y)} |")
     return lines
 
 
-def signal_table(folders: dict[str, Path]) -> list[str]:
+def signal_table(experiments: dict[str, Pooled]) -> list[str]:
     """Markdown: how well PCL's score told success from failure (`stats.signal_report`)."""
     from pcljax import stats
 
-    reports = {name: stats.signal_report(stats.goal_outcomes(folder))
-               for name, folder in folders.items() if "-pcl" in name}
+    reports = {name: stats.signal_report([runs for folder in experiment.folders
+                                          for runs in stats.goal_outcomes(folder)])
+               for name, experiment in experiments.items() if "-pcl" in name}
     reports = {name: r for name, r in reports.items() if r["episodes"]}
     if not reports:
         return []
@@ -256,8 +295,21 @@ def signal_table(folders: dict[str, Path]) -> list[str]:
     return lines
 
 
+def experiments_of(out: Path, setting: str) -> dict[str, Pooled]:
+    """The experiments trained under `setting` in `out`: OUT/<setting>/<name>, pooled
+    with OUT/<setting>-<anything>/<name> (further seeds of it)."""
+    parents = sorted(p for p in out.iterdir() if p.is_dir()
+                     and (p.name == setting or p.name.startswith(f"{setting}-")))
+    found = {}
+    for name in EXPERIMENTS:
+        folders = [p / name for p in parents if (p / name / "metrics.jsonl").exists()]
+        if folders:
+            found[name] = pool(folders)
+    return found
+
+
 def report(out: Path, figures: Path | None, intervals: bool = True) -> str:
-    """Markdown tables (one set per setting) of the run folders under `out`, beside the
+    """Markdown tables (one set per setting) of the experiments under `out`, beside the
     paper's numbers: per seed, then (`intervals`, the stats extra) over seeds with 95%
     intervals, P(improvement) and PCL's difficulty signal; coverage figures per task
     group into `figures` (with `intervals`, IQM curves with bands too)."""
@@ -265,17 +317,16 @@ def report(out: Path, figures: Path | None, intervals: bool = True) -> str:
 
     lines = []
     for setting in SETTINGS:
-        folders = {name: out / setting / name for name in EXPERIMENTS
-                   if (out / setting / name / "metrics.jsonl").exists()}
-        if not folders:
+        experiments = experiments_of(out, setting)
+        if not experiments:
             continue
         lines += [f"### Setting: {setting}", "",
                   "| task | experiment | paper | ours: final coverage per seed | mean +- sd "
                   "| best evaluation per seed | first step >= 0.9 per seed | steps | wall s "
                   "| device |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for name, folder in folders.items():
-            row = summarise(folder)
+        for name, experiment in experiments.items():
+            row = summarise(experiment)
             reach = " / ".join("-" if s is None else f"{s // 1000}k" for s in row["reach_0.9"])
             wall = "" if row["wall_s"] is None else f"{row['wall_s']:.0f}"
             lines.append(
@@ -285,7 +336,7 @@ def report(out: Path, figures: Path | None, intervals: bool = True) -> str:
                 f"{reach} | {row['steps'] // 1000}k | {wall} | "
                 f"{row['device'] or ''} |")
         lines.append("")
-        several = {n: f for n, f in folders.items() if len(summarise(f)["final"]) >= 2}
+        several = {n: e for n, e in experiments.items() if len(e.seeds) >= 2}
         if intervals and several:
             lines += [*statistics_tables(several), ""]
             signal = signal_table(several)
@@ -295,13 +346,17 @@ def report(out: Path, figures: Path | None, intervals: bool = True) -> str:
                           "outcome):", "", *signal, ""]
         if figures is not None:
             for group in dict.fromkeys(EXPERIMENTS.values()):
-                runs = [f for n, f in folders.items() if EXPERIMENTS[n] == group]
-                if runs:
-                    target = figures / f"{setting}-{group.lower().replace(' ', '-')}"
-                    target.mkdir(parents=True, exist_ok=True)
-                    plots.plot_coverage(runs, target, per_seed=False)
-                    if intervals and all(f in several.values() for f in runs):
-                        plots.plot_coverage_intervals(runs, target)
+                names = [n for n in experiments if EXPERIMENTS[n] == group]
+                if not names:
+                    continue
+                target = figures / f"{setting}-{group.lower().replace(' ', '-')}"
+                target.mkdir(parents=True, exist_ok=True)
+                plots.plot_coverage([f for n in names for f in experiments[n].folders],
+                                    target, per_seed=False)
+                if intervals and all(n in several for n in names):
+                    plots.plot_interval_curves(
+                        [(n, experiments[n].steps, experiments[n].coverage) for n in names],
+                        target)
     return "\n".join(lines)
 
 
@@ -314,6 +369,9 @@ def main() -> None:
                        default=list(EXPERIMENTS), help="experiments (default: all)")
     train.add_argument("--settings", nargs="+", choices=SETTINGS, default=list(SETTINGS))
     train.add_argument("--seeds", type=int, default=3, help="seeds per experiment")
+    train.add_argument("--first-seed", type=int, default=0,
+                       help="seed of the first run (further seeds of an experiment go "
+                       "into OUT/<setting>-<anything>/, which `report` pools)")
     train.add_argument("--steps", type=int, help="env steps per run (default: 150k, the "
                        "paper's)")
     train.add_argument("--parallel", action="store_true", help="one process per experiment, "
@@ -327,7 +385,8 @@ def main() -> None:
     if args.command == "run" and args.parallel:
         run_parallel(args)
     elif args.command == "run":
-        run_experiments(args.out, args.only, args.settings, args.seeds, args.steps)
+        run_experiments(args.out, args.only, args.settings, args.seeds, args.steps,
+                        args.first_seed)
     else:
         print(report(args.folder, args.figures, args.intervals))
 

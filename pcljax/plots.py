@@ -76,14 +76,21 @@ def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Pa
 
 
 def plot_coverage_intervals(runs: list[Path], out: Path) -> list[Path]:
-    """Sample-efficiency curves: each run's (or variant's) IQM coverage over its seeds
-    against env steps, with the 95% stratified-bootstrap band (`pcljax.stats`; the
-    `stats` extra). Saved as `out`/coverage-iqm.png/.pdf."""
+    """Sample-efficiency curves of run folders (each run's or variant's seeds), as
+    `plot_interval_curves`."""
+    return plot_interval_curves([group for run in runs for group in coverage_groups(run)],
+                                out)
+
+
+def plot_interval_curves(groups: list[tuple[str, np.ndarray, np.ndarray]],
+                         out: Path) -> list[Path]:
+    """Sample-efficiency curves: for each (label, steps, coverage [N, seeds]) the IQM
+    coverage over its seeds against env steps, with its 95% stratified-bootstrap band
+    (`pcljax.stats`; the `stats` extra). Saved as `out`/coverage-iqm.png/.pdf."""
     from pcljax import stats
 
     fig = Figure(figsize=(6.4, 4))
     ax = fig.subplots()
-    groups = [group for run in runs for group in coverage_groups(run)]
     colors = itertools.cycle(matplotlib.rcParams["axes.prop_cycle"].by_key()["color"])
     for color, (label, steps, coverage) in zip(colors, groups, strict=False):
         if coverage.shape[1] < 2:

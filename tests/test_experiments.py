@@ -2,6 +2,7 @@
 packaged config, the first-reach statistic, and SIGTERM reaching every child."""
 
 import argparse
+import json
 import os
 import signal
 import tomllib
@@ -88,8 +89,46 @@ def test_run_parallel_passes_sigterm_on_to_every_child(tmp_path, monkeypatch):
     monkeypatch.setattr(experiments.subprocess, "Popen", FakeChild)
     before = signal.getsignal(signal.SIGTERM)
     args = argparse.Namespace(out=tmp_path, settings=["defaults"], seeds=1, steps=1000,
-                              only=["dc_motor-uniform", "dc_motor-pcl"])
+                              first_seed=0, only=["dc_motor-uniform", "dc_motor-pcl"])
     experiments.run_parallel(args)
     assert [child.signals for child in FakeChild.made] == [[signal.SIGTERM]] * 2
     assert (tmp_path / "defaults" / "dc_motor-pcl.log").exists()
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def fake_run(folder: Path, seeds: list[int], coverage: list[list[float]], **config) -> Path:
+    """A run folder with a config, a run table and one record per evaluation (5k apart)."""
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({"env": "dc_motor", "seed": seeds[0],
+                                                    "seeds": len(seeds), **config}))
+    (folder / "runs.json").write_text(json.dumps(
+        [{"run": r, "seed": s, "vary": {}} for r, s in enumerate(seeds)]))
+    (folder / "metrics.jsonl").write_text("".join(
+        json.dumps({"step": 5000 * (i + 1), "coverage": c}) + "\n"
+        for i, c in enumerate(coverage)))
+    return folder
+
+
+def test_report_pools_further_seeds_and_gives_intervals(tmp_path):
+    pytest.importorskip("rliable")
+    fake_run(tmp_path / "defaults" / "dc_motor-uniform", [0, 1], [[0.1, 0.2], [0.3, 0.4]])
+    fake_run(tmp_path / "defaults-more" / "dc_motor-uniform", [2, 3, 4],
+             [[0.0, 0.1, 0.2], [0.5, 0.6, 0.7], [0.9, 0.9, 0.9]])
+    fake_run(tmp_path / "defaults" / "dc_motor-pcl", [0, 1, 2], [[0.0] * 3, [0.9, 0.8, 1.0]])
+    found = experiments.experiments_of(tmp_path, "defaults")
+    uniform = found["dc_motor-uniform"]
+    # pooled up to the evaluations every folder reached (the first has two)
+    assert uniform.seeds == [0, 1, 2, 3, 4] and uniform.steps.tolist() == [5000, 10000]
+    np.testing.assert_allclose(uniform.coverage[-1], [0.3, 0.4, 0.5, 0.6, 0.7])
+    text = experiments.report(tmp_path, None)
+    assert "| DC motor | dc_motor-uniform | 5 | 10k | 0.500 [" in text
+    # every PCL seed (0.8-1.0) beats every uniform seed (0.3-0.7)
+    assert "| DC motor | dc_motor-pcl | dc_motor-uniform | 10k | 1.000 [1.000, 1.000] |" in text
+
+
+def test_pooling_refuses_a_seed_twice_and_other_configs(tmp_path):
+    a = fake_run(tmp_path / "a", [0, 1], [[0.1, 0.2]])
+    with pytest.raises(ValueError, match="trained twice"):
+        experiments.pool([a, fake_run(tmp_path / "b", [1, 2], [[0.1, 0.2]])])
+    with pytest.raises(ValueError, match="more than their seeds"):
+        experiments.pool([a, fake_run(tmp_path / "c", [5, 6], [[0.1, 0.2]], steps=9)])
