@@ -136,6 +136,10 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
     drawn = runner.invoke(app, ["plot", str(out), str(out), "--out", str(figures)])
     assert drawn.exit_code == 0, drawn.output
     assert (figures / "coverage.pdf").exists()
+    # each variant has 2 seeds: IQM curves with bands
+    intervals = runner.invoke(app, ["plot", str(out), "--out", str(figures), "--intervals"])
+    assert intervals.exit_code == 0, intervals.output
+    assert (figures / "coverage-iqm.png").stat().st_size > 0
     not_a_run = runner.invoke(app, ["plot", str(tmp_path)])
     assert not_a_run.exit_code == 2 and "not a run folder" in not_a_run.stderr
     again = runner.invoke(app, ["train", "--steps", "800", "--out", str(out), "--config",
