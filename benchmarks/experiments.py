@@ -188,10 +188,15 @@ def pool(folders: list[Path]) -> Pooled:
     """Pool run folders of one experiment that differ only in their seeds (further
     seeds trained later, in OUT/<setting>-<anything>/<name>), up to the evaluations all
     of them reached; refuses other differences and a seed trained twice."""
+    import dataclasses
+
     from pcljax import io, plots
+    from pcljax.config import from_dict
 
     def identity(folder):
-        config = json.loads((folder / io.CONFIG_FILE).read_text())
+        # through the config class, so a field added since a folder was written counts
+        # as its default (the behaviour of the version that wrote it)
+        config = dataclasses.asdict(from_dict(json.loads((folder / io.CONFIG_FILE).read_text())))
         return {k: v for k, v in config.items() if k not in ("seed", "seeds")}
 
     curves, seeds = [plots.coverage_curves(f) for f in folders], []

@@ -99,8 +99,8 @@ def test_run_parallel_passes_sigterm_on_to_every_child(tmp_path, monkeypatch):
 def fake_run(folder: Path, seeds: list[int], coverage: list[list[float]], **config) -> Path:
     """A run folder with a config, a run table and one record per evaluation (5k apart)."""
     folder.mkdir(parents=True)
-    (folder / "config.json").write_text(json.dumps({"env": "dc_motor", "seed": seeds[0],
-                                                    "seeds": len(seeds), **config}))
+    (folder / "config.json").write_text(json.dumps({"seed": seeds[0], "seeds": len(seeds),
+                                                    **config}))
     (folder / "runs.json").write_text(json.dumps(
         [{"run": r, "seed": s, "vary": {}} for r, s in enumerate(seeds)]))
     (folder / "metrics.jsonl").write_text("".join(
@@ -131,4 +131,6 @@ def test_pooling_refuses_a_seed_twice_and_other_configs(tmp_path):
     with pytest.raises(ValueError, match="trained twice"):
         experiments.pool([a, fake_run(tmp_path / "b", [1, 2], [[0.1, 0.2]])])
     with pytest.raises(ValueError, match="more than their seeds"):
-        experiments.pool([a, fake_run(tmp_path / "c", [5, 6], [[0.1, 0.2]], steps=9)])
+        experiments.pool([a, fake_run(tmp_path / "c", [5, 6], [[0.1, 0.2]], steps=9000)])
+    # a field the older folder lacks counts as its default
+    experiments.pool([a, fake_run(tmp_path / "d", [7], [[0.1]], eval_policy="deterministic")])
