@@ -236,15 +236,16 @@ def uniform_of(name: str) -> str:
                 if group == EXPERIMENTS[name] and n.endswith("-uniform"))
 
 
-def common_final(a: Pooled, b: Pooled) -> tuple[int, np.ndarray, np.ndarray]:
-    """(step, coverage of a's seeds, of b's seeds) at the last evaluation both reached."""
-    step = min(a.steps[-1], b.steps[-1])
-    return int(step), a.coverage[a.steps == step][0], b.coverage[b.steps == step][0]
+def common_span(a: Pooled, b: Pooled) -> tuple[int, np.ndarray, np.ndarray]:
+    """(last step, coverage [N, seeds] of a, of b) over the evaluations both reached."""
+    length = min(len(a.steps), len(b.steps))
+    return int(a.steps[length - 1]), a.coverage[:length], b.coverage[:length]
 
 
 def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
     """Markdown: final coverage over seeds with 95% intervals and best 3 of N, then
-    P(experiment > its task's uniform curriculum)."""
+    P(experiment > its task's uniform curriculum) on final coverage and on the mean
+    coverage over all evaluations (the area under the curve: who learns earlier)."""
     from pcljax import stats
 
     lines = ["| task | experiment | seeds | steps | mean [95% CI] | IQM [95% CI] | best 3 of N "
@@ -261,12 +262,14 @@ def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
     pairs = [(name, uniform_of(name)) for name in experiments
              if not name.endswith("-uniform") and uniform_of(name) in experiments]
     if pairs:
-        lines += ["", "| task | experiment | vs | at step | P(experiment > uniform) [95% CI] |",
-                  "| --- | --- | --- | --- | --- |"]
+        lines += ["", "| task | experiment | vs | up to step | P(experiment > uniform) "
+                  "[95% CI]: final coverage | mean coverage over all evaluations |",
+                  "| --- | --- | --- | --- | --- | --- |"]
         for name, baseline in pairs:
-            step, x, y = common_final(experiments[name], experiments[baseline])
+            step, x, y = common_span(experiments[name], experiments[baseline])
             lines.append(f"| {EXPERIMENTS[name]} | {name} | {baseline} | {step // 1000}k | "
-                         f"{stats.probability_of_improvement(x, y)} |")
+                         f"{stats.probability_of_improvement(x[-1], y[-1])} | "
+                         f"{stats.probability_of_improvement(x.mean(0), y.mean(0))} |")
     return lines
 
 

@@ -113,17 +113,20 @@ def test_report_pools_further_seeds_and_gives_intervals(tmp_path):
     pytest.importorskip("rliable")
     fake_run(tmp_path / "defaults" / "dc_motor-uniform", [0, 1], [[0.1, 0.2], [0.3, 0.4]])
     fake_run(tmp_path / "defaults-more" / "dc_motor-uniform", [2, 3, 4],
-             [[0.0, 0.1, 0.2], [0.5, 0.6, 0.7], [0.9, 0.9, 0.9]])
+             [[0.0, 0.1, 0.2], [0.5, 0.6, 0.75], [0.9, 0.9, 0.9]])
     fake_run(tmp_path / "defaults" / "dc_motor-pcl", [0, 1, 2], [[0.0] * 3, [0.9, 0.8, 1.0]])
     found = experiments.experiments_of(tmp_path, "defaults")
     uniform = found["dc_motor-uniform"]
     # pooled up to the evaluations every folder reached (the first has two)
     assert uniform.seeds == [0, 1, 2, 3, 4] and uniform.steps.tolist() == [5000, 10000]
-    np.testing.assert_allclose(uniform.coverage[-1], [0.3, 0.4, 0.5, 0.6, 0.7])
+    np.testing.assert_allclose(uniform.coverage[-1], [0.3, 0.4, 0.5, 0.6, 0.75])
     text = experiments.report(tmp_path, None)
-    assert "| DC motor | dc_motor-uniform | 5 | 10k | 0.500 [" in text
-    # every PCL seed (0.8-1.0) beats every uniform seed (0.3-0.7)
-    assert "| DC motor | dc_motor-pcl | dc_motor-uniform | 10k | 1.000 [1.000, 1.000] |" in text
+    assert "| DC motor | dc_motor-uniform | 5 | 10k | 0.510 [" in text
+    # final: every PCL seed (0.8-1.0) beats every uniform seed (0.3-0.75); mean over the
+    # curve: PCL's 0.45, 0.40, 0.50 against uniform's 0.2, 0.3, 0.25, 0.35, 0.475 wins
+    # 4 + 4 + 5 of the 15 pairs
+    assert ("| DC motor | dc_motor-pcl | dc_motor-uniform | 10k | 1.000 [1.000, 1.000] | "
+            f"{13 / 15:.3f} [") in text
 
 
 def test_pooling_refuses_a_seed_twice_and_other_configs(tmp_path):
