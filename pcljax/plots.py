@@ -56,23 +56,33 @@ def coverage_groups(run: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
 def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Path]:
     """Coverage vs env steps: each run's (or variant's) mean with its min-max band over
     seeds, and each seed's own curve."""
-    fig = Figure(figsize=(6.4, 4))
-    ax = fig.subplots()
+    fig, ax, colors = coverage_axes()
     groups = [group for run in runs for group in coverage_groups(run)]
-    colors = itertools.cycle(matplotlib.rcParams["axes.prop_cycle"].by_key()["color"])
     for color, (label, steps, coverage) in zip(colors, groups, strict=False):
         ax.plot(steps, coverage.mean(axis=1), color=color, label=label)
         ax.fill_between(steps, coverage.min(axis=1), coverage.max(axis=1), color=color,
                         alpha=0.2)
         if per_seed:
             ax.plot(steps, coverage, color=color, alpha=0.35, linewidth=0.8)
+    return save_coverage(fig, ax, "coverage", out / "coverage")
+
+
+def coverage_axes():
+    """(figure, axes, colour cycle) of a coverage-against-steps figure."""
+    fig = Figure(figsize=(6.4, 4))
+    colors = itertools.cycle(matplotlib.rcParams["axes.prop_cycle"].by_key()["color"])
+    return fig, fig.subplots(), colors
+
+
+def save_coverage(fig, ax, ylabel: str, stem: Path) -> list[Path]:
+    """Label, bound and save a coverage figure as `stem`.png/.pdf."""
     ax.set_xlabel("env steps")
-    ax.set_ylabel("coverage")
+    ax.set_ylabel(ylabel)
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    return save(fig, out / "coverage")
+    return save(fig, stem)
 
 
 def plot_coverage_intervals(runs: list[Path], out: Path) -> list[Path]:
@@ -89,22 +99,14 @@ def plot_interval_curves(groups: list[tuple[str, np.ndarray, np.ndarray]],
     (`pcljax.stats`; the `stats` extra). Saved as `out`/coverage-iqm.png/.pdf."""
     from pcljax import stats
 
-    fig = Figure(figsize=(6.4, 4))
-    ax = fig.subplots()
-    colors = itertools.cycle(matplotlib.rcParams["axes.prop_cycle"].by_key()["color"])
+    fig, ax, colors = coverage_axes()
     for color, (label, steps, coverage) in zip(colors, groups, strict=False):
         if coverage.shape[1] < 2:
             raise ValueError(f"{label}: intervals need at least 2 seeds")
         iqm, band = stats.iqm_curve(coverage)
         ax.plot(steps, iqm, color=color, label=f"{label} ({coverage.shape[1]} seeds)")
         ax.fill_between(steps, band[0], band[1], color=color, alpha=0.2)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("coverage: IQM over seeds, 95% CI")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    return save(fig, out / "coverage-iqm")
+    return save_coverage(fig, ax, "coverage: IQM over seeds, 95% CI", out / "coverage-iqm")
 
 
 def chosen_goals(run: Path) -> np.ndarray:

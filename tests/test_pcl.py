@@ -99,16 +99,19 @@ def test_adaptive_quantiles_follow_the_formula():
     assert {0.05, 0.62} <= hit_bounds and 0.95 in hit_bounds  # clamps were exercised
 
 
+def pcl_trainer(overrides: list[str], steps: int):
+    """(config, trainer, hyperparameters, keys) of a tiny 2-seed PCL run."""
+    config = resolve(overrides=overrides, curriculum="pcl", steps=steps, seeds=2)
+    return (config, make_train(config), stack_hyperparameters(config),
+            jax.vmap(jax.random.key)(jnp.array([0, 1])))
+
+
 @pytest.fixture(scope="module")
 def pcl_run(tiny_overrides):
-    config = resolve(
-        overrides=tiny_overrides + ["pcl.strategy=multiweighted", "pcl.adaptive_quantiles=true",
-                                    "pcl.mdn.hidden=[32, 32]", "pcl.num_samples=128",
-                                    "pcl.warmup_episodes=5", "pcl.mdn.batch_size=64"],
-        curriculum="pcl", steps=2000, seeds=2)
-    trainer = make_train(config)
-    hp = stack_hyperparameters(config)
-    config_keys = jax.vmap(jax.random.key)(jnp.array([0, 1]))
+    config, trainer, hp, config_keys = pcl_trainer(
+        tiny_overrides + ["pcl.strategy=multiweighted", "pcl.adaptive_quantiles=true",
+                          "pcl.mdn.hidden=[32, 32]", "pcl.num_samples=128",
+                          "pcl.warmup_episodes=5", "pcl.mdn.batch_size=64"], 2000)
     state, metrics = jax.jit(trainer.train)(config_keys, hp)
     return config, state, jax.device_get(metrics)
 
@@ -137,15 +140,12 @@ def test_each_ended_episode_reports_the_score_its_goal_was_chosen_with(tiny_over
     """The goals pending at the end of one chunk end in the next: their first ended
     record per env carries exactly the score and quantile they were chosen with, and a
     static band holds every chosen quantile."""
-    config = resolve(
-        overrides=tiny_overrides + ["pcl.mdn.hidden=[16]", "pcl.num_samples=64",
-                                    "pcl.warmup_episodes=2", "pcl.mdn.batch_size=32",
-                                    "pcl.q_lower=0.25", "pcl.q_upper=0.75"],
-        curriculum="pcl", steps=1200, seeds=2)
-    trainer = make_train(config)
-    hp = stack_hyperparameters(config)
+    _, trainer, hp, keys = pcl_trainer(
+        tiny_overrides + ["pcl.mdn.hidden=[16]", "pcl.num_samples=64",
+                          "pcl.warmup_episodes=2", "pcl.mdn.batch_size=32",
+                          "pcl.q_lower=0.25", "pcl.q_upper=0.75"], 1200)
     chunk = jax.jit(trainer.chunk, static_argnums=2)
-    state = trainer.init(jax.vmap(jax.random.key)(jnp.array([0, 1])), hp)
+    state = trainer.init(keys, hp)
     state, _ = chunk(state, hp, 300)
     pending = jax.device_get(state.runs.goal_diagnostics)
     state, summary = jax.device_get(chunk(state, hp, 300))
