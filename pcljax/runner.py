@@ -45,10 +45,6 @@ def chosen_goals(summary: dict) -> list[list]:
     return [goals[:, k][mask[:, k]].round(5).tolist() for k in range(goals.shape[1])]
 
 
-#: the per-episode fields of `goal_outcomes`, in order
-GOAL_OUTCOME_FIELDS = ("score", "quantile", "success")
-
-
 def goal_outcomes(summary: dict) -> list[list] | None:
     """Per run, [score, quantile, success] of every episode that ended in the chunk whose
     goal the curriculum's model chose (PCL after its warm-up; None for a curriculum
