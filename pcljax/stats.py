@@ -10,14 +10,14 @@ Each experiment is one task here, so the stratified bootstrap resamples its seed
 
 from __future__ import annotations
 
-import warnings
 from typing import NamedTuple
 
 import numpy as np
 import scipy.stats
 
-#: bootstrap replications of the reported intervals (rliable's default is 50000; the
-#: interval ends move by under 0.005 beyond a few thousand on our 10-run samples)
+#: bootstrap replications of the reported intervals (rliable's default is 50000). On the
+#: 10-seed DC finals the interval ends differ by up to 0.015 between bootstrap seeds at
+#: 5000 and by 0.005 at 50000; 5000 keeps a whole report to about a minute on 2 cores
 REPS = 5000
 CONFIDENCE = 0.95
 
@@ -44,14 +44,18 @@ def _rliable():
 
 def _bootstrap(data, function, reps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """rliable's (point, [2, ...] interval) of `function` over one method's `data` (an
-    array, or a list of arrays resampled independently), seeded; arch's notice that
-    rliable passes a legacy `random_state` is silenced."""
+    array, or a list of arrays resampled independently). rliable 1.2 draws its resamples
+    from numpy's global generator whatever `random_state` it is given, so that generator
+    is seeded with `seed` for the call and restored after it: the same data give the
+    same interval."""
     library, _ = _rliable()
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
         points, intervals = library.get_interval_estimates(
-            {"data": data}, function, reps=reps, confidence_interval_size=CONFIDENCE,
-            random_state=np.random.RandomState(seed))
+            {"data": data}, function, reps=reps, confidence_interval_size=CONFIDENCE)
+    finally:
+        np.random.set_state(saved)
     return points["data"], intervals["data"]
 
 

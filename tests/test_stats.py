@@ -115,3 +115,15 @@ def test_signal_report_on_a_hand_made_log(tmp_path):
     assert by_quantile[(0.8, 1.0)]["success_rate"] == 1.0
     assert [s["episodes"] for s in report["stages"]] == [4, 4]
     assert stats.signal_report([]) == {"episodes": 0}
+
+
+def test_intervals_are_reproducible_and_leave_numpy_alone():
+    rng = np.random.default_rng(4)
+    x, y = rng.uniform(size=10), rng.uniform(size=10)
+    np.random.seed(123)
+    before = np.random.random()
+    np.random.seed(123)
+    first = stats.probability_of_improvement(x, y, reps=500, seed=7)
+    assert np.random.random() == before  # the global generator is restored
+    assert stats.probability_of_improvement(x, y, reps=500, seed=7) == first
+    assert stats.aggregate(x, reps=500, seed=7) == stats.aggregate(x, reps=500, seed=7)
