@@ -199,9 +199,10 @@ def pool(folders: list[Path]) -> Pooled:
         config = dataclasses.asdict(from_dict(json.loads((folder / io.CONFIG_FILE).read_text())))
         return {k: v for k, v in config.items() if k not in ("seed", "seeds")}
 
-    curves, seeds = [plots.coverage_curves(f) for f in folders], []
+    curves, seeds, reference = [plots.coverage_curves(f) for f in folders], [], identity(
+        folders[0])
     for folder in folders:
-        if identity(folder) != identity(folders[0]):
+        if identity(folder) != reference:
             raise ValueError(f"{folder} and {folders[0]} differ in more than their seeds")
         seeds += [entry["seed"] for entry in io.read_runs(folder)]
     if len(set(seeds)) != len(seeds):
