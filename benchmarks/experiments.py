@@ -119,7 +119,7 @@ def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int
             t0 = time.perf_counter()
             if folder.exists() and io.latest_checkpoint(folder) is not None:
                 records = io.read_metrics(folder)
-                if runner.finished(io.open_run(folder), records):
+                if runner.finished(io.open_run(folder, checkpoints=False), records):
                     print(f"{setting}/{name}: complete, skipped", flush=True)
                     continue
                 records = runner.resume(folder, progress=False, tensorboard=False)

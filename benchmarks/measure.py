@@ -15,6 +15,7 @@ import os
 import platform
 import time
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -196,11 +197,37 @@ def flops_per_env_step(components: list, loop: dict) -> float:
     return flops
 
 
-def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
-                    total_steps: int, hp_batch: Callable | None = None,
-                    extra: tuple[str, ...] = ()) -> dict:
-    """Aggregate env steps/s of the training loop (coverage evaluation excluded) over
-    about `total_steps` env steps of all `seeds` runs, once learning has started.
+class LoopProgram(NamedTuple):
+    """A compiled chunk of the training loop (no evaluation) and what it was built from."""
+
+    config: Any
+    trainer: Any
+    hp: dict
+    keys: jax.Array
+    iterations: int
+    compiled: Callable
+    compile_s: float
+
+    def step(self, state):
+        """One chunk of `iterations` loop iterations."""
+        return self.compiled(state, self.hp)
+
+    def warm(self):
+        """A fresh state, run until learning has been on for a full chunk."""
+        config, trainer = self.config, self.trainer
+        state = jax.jit(trainer.init)(self.keys, self.hp)
+        while int(state.env_steps) < (trainer.learning_starts
+                                      + self.iterations * config.num_envs):
+            state, _ = self.step(state)
+        return jax.block_until_ready(state)
+
+
+def loop_program(env: str, curriculum: str, config_name: str, seeds: int,
+                 total_steps: int, hp_batch: Callable | None = None,
+                 extra: tuple[str, ...] = ()) -> LoopProgram:
+    """The loop of `seeds` runs compiled for chunks of about `total_steps` env steps of
+    all runs together (a whole number of update periods, and at least one episode per
+    run, so each chunk holds its goal proposals).
 
     `hp_batch(config) -> hp`: hyperparameters that differ per run (default: the same);
     `extra`: further config overrides."""
@@ -208,7 +235,6 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
                      overrides=[*overrides(config_name), *extra])
     trainer = make_train(config)
     period = math.lcm(trainer.train_period, trainer.learn_period or 1)
-    # at least one episode per run, so each timed chunk holds its goal proposals
     per_run = max(total_steps // seeds, trainer.env.episode_length)
     iterations = -(-per_run // (period * config.num_envs)) * period
     hp = shard_runs(hp_batch(config) if hp_batch else stack_hyperparameters(config), seeds)
@@ -217,21 +243,29 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
     state = jax.jit(trainer.init)(keys, hp)
     chunk = jax.jit(trainer.chunk, static_argnums=(2, 3), donate_argnums=0)
     compiled = chunk.lower(state, hp, iterations, False).compile()
-    compile_s = time.perf_counter() - t0
-    # warm-up chunks: fill the replay until learning has run a full chunk
-    while int(state.env_steps) < trainer.learning_starts + iterations * config.num_envs:
-        state, _ = compiled(state, hp)
-    jax.block_until_ready(state)
+    return LoopProgram(config, trainer, hp, keys, iterations,
+                       lambda state, hp: compiled(state, hp), time.perf_counter() - t0)
+
+
+def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
+                    total_steps: int, hp_batch: Callable | None = None,
+                    extra: tuple[str, ...] = ()) -> dict:
+    """Aggregate env steps/s of the training loop (coverage evaluation excluded) over
+    about `total_steps` env steps of all `seeds` runs, once learning has started
+    (arguments as `loop_program`'s)."""
+    program = loop_program(env, curriculum, config_name, seeds, total_steps, hp_batch, extra)
+    config, trainer = program.config, program.trainer
+    state = program.warm()
     t0 = time.perf_counter()
-    state, metrics = compiled(state, hp)
+    state, metrics = program.step(state)
     jax.block_until_ready((state, metrics))
     seconds = time.perf_counter() - t0
-    steps = seeds * iterations * config.num_envs
+    steps = seeds * program.iterations * config.num_envs
     return {"env": env, "config": config_name, "curriculum": curriculum, "runs": seeds,
             "hp_batch": hp_batch is not None,
             "run_updates": "sequential" if trainer.updates_sequentially(seeds) else "vmapped",
             "steps_per_s": steps / seconds,
-            "per_run_steps_per_s": steps / seconds / seeds, "compile_s": compile_s,
+            "per_run_steps_per_s": steps / seconds / seeds, "compile_s": program.compile_s,
             "timed_steps": steps, "devices": len(jax.local_devices()),
             "schedule": {"sac_train_every": config.sac.train_every,
                          "gradient_steps": config.sac.gradient_steps,

@@ -329,7 +329,7 @@ def plot(
 
     for run in runs:
         try:
-            io.open_run(run)
+            io.open_run(run, checkpoints=False)
         except io.RunDirError as error:
             fail(str(error))
         if not io.read_metrics(run):

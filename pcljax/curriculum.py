@@ -1,12 +1,20 @@
 """The curriculum interface and the baseline uniform curriculum.
 
-A curriculum picks the goal of every episode. The trainer calls, per env and in order:
-`update(state, success, hp)` with the outcome of the episode that just ended, then
-`propose(state, key, s0, policy, hp)` with the first observation of the next episode
-and the current policy `policy(obs[M, O], goals[M, G]) -> actions[M, A]`. A curriculum
-that learns a model of the agent trains it in `learn(state, key, replay, hp)`, which the
-trainer calls every `learn_every` env steps (None: never). All four are pure and
-jit-able; `state` is any pytree.
+A curriculum picks the goal of every episode. At a step where episodes ended, the
+trainer calls, per env in order, `update(state, success, hp)` with the outcome of each
+episode that ended; then a proposal for each of those envs, in two parts:
+
+- `prepare(state, key, s0, policy, hp)`: the costly part (candidates, their scores),
+  from the first observation s0 of the next episode and the current policy
+  `policy(obs[M, O], goals[M, G]) -> actions[M, A]`. It is computed for all ended
+  episodes at once, from the state as it was after the updates, so it must not read
+  what `choose` changes;
+- `choose(state, prepared, key, hp) -> (state, goal, diagnostics)`: the cheap part,
+  per env in order, with the same `key`.
+
+`propose` is the two in a row. A curriculum that learns a model of the agent trains it
+in `learn(state, key, replay, hp)`, which the trainer calls every `learn_every` env
+steps (None: never). All are pure and jit-able; `state` is any pytree.
 """
 
 from __future__ import annotations
@@ -33,11 +41,21 @@ class Curriculum:
     def init(self, key: jax.Array, hp: dict) -> Any:
         return ()
 
+    def prepare(self, state: Any, key: jax.Array, s0: jax.Array, policy: Policy,
+                hp: dict) -> Any:
+        """The costly, order-free part of a proposal (any pytree of arrays)."""
+        raise NotImplementedError
+
+    def choose(self, state: Any, prepared: Any, key: jax.Array,
+               hp: dict) -> tuple[Any, jax.Array, dict]:
+        """(state, goal [G], diagnostics dict of scalars) from `prepare`'s result."""
+        raise NotImplementedError
+
     def propose(
         self, state: Any, key: jax.Array, s0: jax.Array, policy: Policy, hp: dict
     ) -> tuple[Any, jax.Array, dict]:
-        """(state, goal [G], diagnostics dict of scalars)."""
-        raise NotImplementedError
+        """One goal for an episode starting at s0: (state, goal [G], diagnostics)."""
+        return self.choose(state, self.prepare(state, key, s0, policy, hp), key, hp)
 
     def update(self, state: Any, success: jax.Array, hp: dict) -> Any:
         return state
@@ -53,5 +71,8 @@ class Curriculum:
 class UniformCurriculum(Curriculum):
     """The paper's baseline: every goal from the env's uniform goal distribution."""
 
-    def propose(self, state, key, s0, policy, hp):
-        return state, self.env.sample_goal_for(key, s0), {}
+    def prepare(self, state, key, s0, policy, hp):
+        return self.env.sample_goal_for(key, s0)
+
+    def choose(self, state, prepared, key, hp):
+        return state, prepared, {}

@@ -19,7 +19,8 @@ Both share one interface, so SAC and the trainer never branch on the kind:
 of one SAC update's next-state and current-state samples: independent for the Gaussian,
 one matrix for both under gSDE, as SB3 draws one per gradient step), `mode(params, x)`
 (the deterministic action), and for acting in the envs `init_exploration(key, params, E)`,
-`explore(params, x, exploration, key)` and `redraw(exploration, params, key, now)`.
+`explore(params, x, exploration, key)` and `redraw(exploration, params, key)` (the
+trainer calls it only at the steps where the noise is redrawn).
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ class GaussianPolicy:
     def explore(self, params: dict, x: jax.Array, exploration: Any, key: jax.Array):
         return self.sample(params, x, key)[0]
 
-    def redraw(self, exploration: Any, params: dict, key: jax.Array, now: jax.Array) -> Any:
+    def redraw(self, exploration: Any, params: dict, key: jax.Array) -> Any:
         return exploration
 
 
@@ -164,18 +165,16 @@ class GSDEPolicy:
 
     def init_exploration(self, key: jax.Array, params: dict, num_envs: int) -> jax.Array:
         """One exploration matrix W per env: [E, latent, A]."""
-        return self.redraw(jnp.zeros((num_envs, *self.shape)), params, key, jnp.bool_(True))
+        return self.redraw(jnp.zeros((num_envs, *self.shape)), params, key)
 
     def explore(self, params: dict, x: jax.Array, exploration: jax.Array, key: jax.Array):
         mean, latent, log_std = self.network.apply(params, x)
         return self.act_and_log_prob(mean, latent, log_std, exploration)[0]
 
-    def redraw(self, exploration: jax.Array, params: dict, key: jax.Array,
-               now: jax.Array) -> jax.Array:
-        """Fresh matrices from the current log_std where `now` (a scalar) holds."""
+    def redraw(self, exploration: jax.Array, params: dict, key: jax.Array) -> jax.Array:
+        """Fresh matrices from the current log_std."""
         std = jnp.exp(params["params"]["log_std"])
-        fresh = std * jax.random.normal(key, exploration.shape)
-        return jnp.where(now, fresh, exploration)
+        return std * jax.random.normal(key, exploration.shape)
 
 
 def make_policy(exploration: str, hidden: Sequence[int], action_size: int,

@@ -30,7 +30,10 @@ RUNS_FILE = "runs.json"
 #: the package version and folder format that wrote the run
 VERSION_FILE = "pcljax.json"
 #: layout of run folders and checkpoints; a folder of another format is refused
-FOLDER_FORMAT = 4
+FOLDER_FORMAT = 5
+#: earlier formats whose config and metrics this version still reads (plots, reports);
+#: their checkpoints it cannot restore (format 5 added PCLState.model_changed)
+METRICS_FORMATS = (4, FOLDER_FORMAT)
 #: checkpoints kept: the newest and the one before it
 CHECKPOINTS_KEPT = 2
 
@@ -79,9 +82,10 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def open_run(path: str | Path) -> TrainConfig:
+def open_run(path: str | Path, checkpoints: bool = True) -> TrainConfig:
     """The config of an existing run folder, after checking that this version of pcljax
-    wrote it; raises RunDirError naming what is wrong."""
+    wrote it (`checkpoints=False`: that it reads its metrics, for what needs no
+    checkpoint); raises RunDirError naming what is wrong."""
     path = Path(path)
     if not path.is_dir():
         raise RunDirError(f"{path} is not a folder")
@@ -93,7 +97,8 @@ def open_run(path: str | Path) -> TrainConfig:
         raise RunDirError(f"{path} has no readable {VERSION_FILE}: written by another "
                           "version of pcljax") from None
     ours = package_version()
-    if stamp.get("format") != FOLDER_FORMAT or stamp.get("pcljax") != ours:
+    formats = (FOLDER_FORMAT,) if checkpoints else METRICS_FORMATS
+    if stamp.get("format") not in formats or stamp.get("pcljax") != ours:
         raise RunDirError(f"{path} was written by pcljax {stamp.get('pcljax')} (folder format "
                           f"{stamp.get('format')}); this is pcljax {ours} (format "
                           f"{FOLDER_FORMAT})")

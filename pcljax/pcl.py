@@ -43,6 +43,8 @@ class PCLState(NamedTuple):
     #: MDN variables at the previous goal choice (for the learning-progress term)
     previous_params: dict
     previous_batch_stats: dict
+    #: whether the MDN learned since the previous goal choice
+    model_changed: jax.Array  # bool
     recent_goals: jax.Array  # [R, G]
     recent_count: jax.Array  # int32, goals written so far
     outcomes: jax.Array  # [N] ring of 0/1 episode outcomes
@@ -129,6 +131,7 @@ class PCLCurriculum(Curriculum):
             mdn=mdn_state,
             previous_params=mdn_state.params,
             previous_batch_stats=mdn_state.batch_stats,
+            model_changed=jnp.zeros((), bool),
             recent_goals=jnp.zeros((c.recent_goals, self.env.goal_size), jnp.float32),
             recent_count=jnp.zeros((), jnp.int32),
             outcomes=jnp.zeros((c.window,), jnp.float32),
@@ -174,34 +177,48 @@ class PCLCurriculum(Curriculum):
         drawn = mdn_lib.sample(mixture, model_key)
         return jnp.clip(drawn, self.env.goal_low, self.env.goal_high)
 
-    def propose(self, state, key, s0, policy, hp):
-        c, hpp = self.config, hp["pcl"]
-        candidate_key, pick_key, warm_key = jax.random.split(key, 3)
+    def prepare(self, state, key, s0, policy, hp):
+        """Candidates, their log scores and band, the warm-up goal and (multiweighted)
+        the scores under the MDN of the previous choice, for one start s0."""
+        candidate_key, _, warm_key = jax.random.split(key, 3)
         goals = self.candidates(state, candidate_key, s0, policy)
         obs = jnp.broadcast_to(s0, (goals.shape[0],) + s0.shape)
         actions = policy(obs, goals)
         log_p = self.score(state.mdn, s0, goals, actions)
-        mask = band_mask(log_p, state.q_lower, state.q_upper)
+        prepared = {"goals": goals, "log_p": log_p,
+                    "band": band_mask(log_p, state.q_lower, state.q_upper),
+                    "warm_goal": self.env.sample_goal_for(warm_key, s0)}
+        if self.config.strategy == "multiweighted":
+            previous = state.mdn._replace(params=state.previous_params,
+                                          batch_stats=state.previous_batch_stats)
+            prepared["log_p_old"] = self.score(previous, s0, goals, actions)
+        return prepared
+
+    def choose(self, state, prepared, key, hp):
+        c = self.config
+        _, pick_key, _ = jax.random.split(key, 3)
+        goals, log_p, mask = prepared["goals"], prepared["log_p"], prepared["band"]
         p = jnp.exp(log_p)
         if c.strategy == "uniform":
             weights = jnp.ones_like(p)
         elif c.strategy == "weighted":
             weights = p
         else:
-            previous = state.mdn._replace(params=state.previous_params,
-                                          batch_stats=state.previous_batch_stats)
-            p_old = jnp.exp(self.score(previous, s0, goals, actions))
+            # `prepare` scored under the MDN of the choice before this step's; once a
+            # choice is made, "previous" is the current MDN until it learns again
+            p_old = jnp.exp(jnp.where(state.model_changed, prepared["log_p_old"], log_p))
             R = state.recent_goals.shape[0]
             recent_valid = jnp.arange(R) < jnp.minimum(state.recent_count, R)
             weights = multiweighted_score(p, p_old, novelty(goals, state.recent_goals,
-                                                             recent_valid), hpp)
+                                                             recent_valid), hp["pcl"])
         index = jax.random.categorical(pick_key, selection_logits(weights, mask))
         warm = state.outcome_count < c.warmup_episodes
-        goal = jnp.where(warm, self.env.sample_goal_for(warm_key, s0), goals[index])
+        goal = jnp.where(warm, prepared["warm_goal"], goals[index])
         R = state.recent_goals.shape[0]
         state = state._replace(
             previous_params=state.mdn.params,
             previous_batch_stats=state.mdn.batch_stats,
+            model_changed=jnp.zeros((), bool),
             recent_goals=state.recent_goals.at[state.recent_count % R].set(goal),
             recent_count=state.recent_count + 1,
         )
@@ -241,4 +258,4 @@ class PCLCurriculum(Curriculum):
             "goal": self.env.achieved_goal(replay.next_obs[target.slot, target.env]),
         }
         mdn_state, metrics = self.model.update(state.mdn, batch, update_key, hp["mdn"])
-        return state._replace(mdn=mdn_state), metrics
+        return state._replace(mdn=mdn_state, model_changed=jnp.ones((), bool)), metrics

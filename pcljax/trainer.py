@@ -34,6 +34,7 @@ from pcljax.curriculum import Curriculum, UniformCurriculum
 from pcljax.evaluate import make_evaluate
 from pcljax.pcl import PCLCurriculum
 from pcljax.sac import SAC, SACState
+from pcljax.sparse import map_marked
 
 CURRICULA: dict[str, Callable[[GoalEnv, TrainConfig], Curriculum]] = {
     "uniform": lambda env, config: UniformCurriculum(env),
@@ -204,26 +205,21 @@ class Trainer:
         return lambda obs, goals: self.sac.deterministic_action(
             actor_params, jnp.concatenate([obs, goals], axis=-1))
 
-    def _choose_goals(self, curriculum: Any, key: jax.Array, s0: jax.Array,
-                      mask: jax.Array, actor_params: dict, hp: dict):
-        """Sequentially (in env order) propose a goal for every masked env."""
-        policy = self.policy(actor_params)
+    def _choose_goals(self, curriculum: Any, prepared: Any, keys: jax.Array,
+                      mask: jax.Array, hp: dict):
+        """Goals of one run's masked envs from their prepared proposals, in env order
+        (the cheap part of a proposal, so a per-env select costs little)."""
         template = self.curriculum.diagnostics_template()
 
         def per_env(cur, inputs):
-            needed, key, obs = inputs
-
-            def choose(cur):
-                return self.curriculum.propose(cur, key, obs, policy, hp)
-
-            def keep(cur):
-                return cur, jnp.zeros(self.env.goal_size, jnp.float32), template
-
-            cur, goal, info = jax.lax.cond(needed, choose, keep, cur)
+            needed, prepared, key = inputs
+            chosen, goal, info = self.curriculum.choose(cur, prepared, key, hp)
+            cur = jax.tree.map(lambda a, b: jnp.where(needed, a, b), chosen, cur)
+            goal = jnp.where(needed, goal, 0.0)
+            info = jax.tree.map(lambda a, b: jnp.where(needed, a, b), info, template)
             return cur, (goal, info)
 
-        keys = jax.random.split(key, mask.shape[0])
-        return jax.lax.scan(per_env, curriculum, (mask, keys, s0))
+        return jax.lax.scan(per_env, curriculum, (mask, prepared, keys))
 
     def _record_outcomes(self, curriculum: Any, success: jax.Array, mask: jax.Array,
                          hp: dict) -> Any:
@@ -315,8 +311,11 @@ class Trainer:
         sac_state = self.sac.init(sac_key, hp["sac"])
         curriculum = self.curriculum.init(cur_key, hp)
         env_state = jax.vmap(self.env.reset)(jax.random.split(reset_key, E))
+        goal_keys = jax.random.split(goal_key, E)
+        prepared = jax.vmap(self.curriculum.prepare, in_axes=(None, 0, 0, None, None))(
+            curriculum, goal_keys, env_state.obs, self.policy(sac_state.actor_params), hp)
         curriculum, (goals, goal_diagnostics) = self._choose_goals(
-            curriculum, goal_key, env_state.obs, jnp.ones(E, bool), sac_state.actor_params, hp)
+            curriculum, prepared, goal_keys, jnp.ones(E, bool), hp)
         env_state = jax.vmap(self.env.set_goal)(env_state, goals)
         replay = rb.init(self.capacity_per_env, E, self.obs_size, self.env.action_size,
                          self.env.goal_size)
@@ -360,25 +359,46 @@ class Trainer:
         return run._replace(env_state=next_state, replay=replay,
                             episode_return=episode_return, warmup_action=held)
 
-    def _episode_boundary(self, run: RunState, key: jax.Array, hp: dict):
-        """Record the outcomes of finished episodes, reset those envs, pick new goals."""
-        done = run.env_state.done > 0
-        success = run.env_state.info["success"] > 0
-        reset_key, goal_key = jax.random.split(key)
-        curriculum = self._record_outcomes(run.curriculum, success, done, hp)
-        fresh = jax.vmap(self.env.reset)(jax.random.split(reset_key, done.shape[0]))
-        curriculum, (goals, info) = self._choose_goals(
-            curriculum, goal_key, fresh.obs, done, run.sac.actor_params, hp)
-        fresh = jax.vmap(self.env.set_goal)(fresh, goals)
-        episode = {"done": done, "success": success, "return": run.episode_return,
-                   "goal": goals, "curriculum": info, "ended_goal": run.goal_diagnostics}
-        run = run._replace(
-            env_state=where_tree(done, fresh, run.env_state),
+    def _episode_boundaries(self, runs: RunState, keys: jax.Array, hp: dict):
+        """For every run: record the outcomes of finished episodes, reset those envs and
+        pick their new goals. Resets and the costly part of each proposal run only for
+        the envs whose episode ended (`sparse.map_marked` over all runs' envs)."""
+        done = runs.env_state.done > 0  # [K, E]
+        success = runs.env_state.info["success"] > 0
+        K, E = done.shape
+        curriculum = jax.vmap(self._record_outcomes)(runs.curriculum, success, done, hp)
+
+        def env_keys(key):
+            reset_key, goal_key = jax.random.split(key)
+            return jax.random.split(reset_key, E), jax.random.split(goal_key, E)
+
+        reset_keys, goal_keys = jax.vmap(env_keys)(keys)  # [K, E] each
+
+        def fresh_episode(row):
+            run, env = row // E, row % E
+            cur, params, run_hp = (jax.tree.map(lambda leaf: leaf[run], tree)
+                                   for tree in (curriculum, runs.sac.actor_params, hp))
+            state = self.env.reset(reset_keys[run, env])
+            prepared = self.curriculum.prepare(cur, goal_keys[run, env], state.obs,
+                                               self.policy(params), run_hp)
+            return state, prepared
+
+        row_shapes = jax.eval_shape(fresh_episode, jnp.zeros((), jnp.int32))
+        initial = jax.tree.map(lambda s: jnp.zeros((K * E, *s.shape), s.dtype), row_shapes)
+        fresh, prepared = jax.tree.map(lambda a: a.reshape(K, E, *a.shape[1:]),
+                                       map_marked(fresh_episode, done.reshape(-1), initial))
+        curriculum, (goals, info) = jax.vmap(self._choose_goals)(
+            curriculum, prepared, goal_keys, done, hp)
+        fresh = jax.vmap(jax.vmap(self.env.set_goal))(fresh, goals)
+        episode = {"done": done, "success": success, "return": runs.episode_return,
+                   "goal": goals, "curriculum": info, "ended_goal": runs.goal_diagnostics}
+        runs = runs._replace(
+            env_state=where_tree(done, fresh, runs.env_state),
             curriculum=curriculum,
-            episode_return=jnp.where(done, 0.0, run.episode_return),
-            goal_diagnostics=where_tree(done, info, run.goal_diagnostics),
+            episode_return=jnp.where(done, 0.0, runs.episode_return),
+            goal_diagnostics=where_tree(done, info, runs.goal_diagnostics),
         )
-        return run, episode
+        return runs, episode
 
     def _iteration(self, state: TrainState, hp: dict):
         runs, env_steps = state
@@ -391,7 +411,7 @@ class Trainer:
         iteration = env_steps // E
 
         def boundary(runs):
-            return jax.vmap(self._episode_boundary)(runs, keys[:, 2], hp)
+            return self._episode_boundaries(runs, keys[:, 2], hp)
 
         # outcomes are masked by `done`, so a step without a boundary reports zeros
         runs, episode = self._maybe(jnp.any(runs.env_state.done > 0), boundary, runs, fill=0)
@@ -406,10 +426,13 @@ class Trainer:
         # new exploration noise, drawn from the policy before this call's updates
         every = self.config.sac.gsde_resample_every
         redraw_now = train_now if every is None else iteration % every == 0
-        runs = runs._replace(exploration=jax.vmap(
-            self.sac.policy.redraw, in_axes=(0, 0, 0, None))(
-                runs.exploration, runs.sac.actor_params,
-                jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys[:, 0], 1), redraw_now))
+        def redraw(exploration):
+            return jax.vmap(self.sac.policy.redraw)(
+                exploration, runs.sac.actor_params,
+                jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys[:, 0], 1))
+
+        runs = runs._replace(exploration=jax.lax.cond(redraw_now, redraw, lambda e: e,
+                                                      runs.exploration))
         runs, sac_metrics = self._maybe(train_now, train, runs)
         metrics = {"episode": episode, "sac": sac_metrics, "env_steps": env_steps,
                    "ran": {"sac": train_now}}

@@ -75,10 +75,8 @@ def test_gsde_redraw_and_update_noise(gsde):
     many = policy.init_exploration(jax.random.key(2), params, 2000)
     standard = np.asarray(many / jnp.exp(params["params"]["log_std"]))
     assert abs(standard.mean()) < 0.01 and abs(standard.std() - 1) < 0.01
-    kept = policy.redraw(first, params, jax.random.key(4), jnp.bool_(False))
-    np.testing.assert_array_equal(np.asarray(kept), np.asarray(first))
-    fresh = policy.redraw(first, params, jax.random.key(4), jnp.bool_(True))
-    assert not np.allclose(np.asarray(fresh), np.asarray(first))
+    fresh = policy.redraw(first, params, jax.random.key(4))
+    assert fresh.shape == first.shape and not np.allclose(np.asarray(fresh), np.asarray(first))
     # one SAC update's next-state and current-state samples share one matrix (SB3 draws
     # one per gradient step); the Gaussian policy's are independent
     critic_noise, actor_noise = policy.update_noise(jax.random.key(5))

@@ -164,3 +164,62 @@ def test_each_ended_episode_reports_the_score_its_goal_was_chosen_with(tiny_over
         score, quantile, success = np.asarray(run_outcomes).T
         assert np.all((score > 0) & (score <= 1)) and set(success) <= {0.0, 1.0}
         assert np.all((quantile >= 0.25) & (quantile <= 0.75 + 1 / 64))
+
+
+def test_batched_boundary_matches_proposing_env_by_env(tiny_overrides):
+    """The trainer resets and prepares proposals for all ended episodes of all runs at
+    once (`sparse.map_marked`), then chooses env by env: the same goals, diagnostics
+    and curriculum state as proposing for each ended env in order, one `propose` after
+    another. Multiweighted right after a model update, so the learning-progress term
+    (scores under the MDN of the previous choice) is live for each run's first choice."""
+    config = resolve(overrides=tiny_overrides + [
+        "num_envs=4", "pcl.strategy=multiweighted", "pcl.adaptive_quantiles=true",
+        "pcl.mdn.hidden=[16]", "pcl.num_samples=32", "pcl.warmup_episodes=0",
+        "pcl.mdn.batch_size=16", "pcl.beta2=5.0"], curriculum="pcl", seeds=2)
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    state = trainer.init(jax.vmap(jax.random.key)(jnp.array([3, 4])), hp)
+    runs = state.runs
+    learned, _ = jax.vmap(trainer.curriculum.learn)(
+        runs.curriculum, jax.random.split(jax.random.key(5), 2), runs.replay, hp)
+    assert bool(jnp.all(learned.model_changed))
+    done = jnp.array([[1, 0, 1, 1], [0, 1, 0, 1]], jnp.float32)
+    success = jnp.array([[1, 0, 0, 1], [0, 1, 0, 0]], jnp.float32)
+    runs = runs._replace(curriculum=learned, env_state=runs.env_state.replace(
+        done=done, info={**runs.env_state.info, "success": success}))
+    keys = jax.random.split(jax.random.key(6), 2)
+    after, episode = jax.jit(trainer._episode_boundaries)(runs, keys, hp)
+
+    for k in range(2):
+        cur = jax.tree.map(lambda leaf, k=k: leaf[k], learned)
+        run_hp = jax.tree.map(lambda leaf, k=k: leaf[k], hp)
+        policy = trainer.policy(jax.tree.map(lambda leaf, k=k: leaf[k],
+                                             runs.sac.actor_params))
+        ended = [e for e in range(4) if done[k, e]]
+        for e in ended:
+            cur = trainer.curriculum.update(cur, success[k, e] > 0, run_hp)
+        reset_key, goal_key = jax.random.split(keys[k])
+        reset_keys, goal_keys = jax.random.split(reset_key, 4), jax.random.split(goal_key, 4)
+        for e in ended:
+            fresh = trainer.env.reset(reset_keys[e])
+            cur, goal, info = trainer.curriculum.propose(cur, goal_keys[e], fresh.obs,
+                                                         policy, run_hp)
+            np.testing.assert_allclose(np.asarray(after.env_state.obs[k, e]),
+                                       np.asarray(fresh.obs), rtol=1e-6)
+            np.testing.assert_allclose(np.asarray(episode["goal"][k, e]), np.asarray(goal),
+                                       rtol=1e-5)
+            np.testing.assert_allclose(np.asarray(after.env_state.info["goal"][k, e]),
+                                       np.asarray(goal), rtol=1e-5)
+            for name, value in info.items():
+                np.testing.assert_allclose(np.asarray(episode["curriculum"][name][k, e]),
+                                           np.asarray(value), rtol=1e-4, err_msg=name)
+        got = jax.tree.map(lambda leaf, k=k: leaf[k], after.curriculum)
+        for name in ("recent_goals", "recent_count", "outcome_count", "q_lower", "q_upper",
+                     "model_changed", "previous_params"):
+            jax.tree.map(lambda a, b, name=name: np.testing.assert_allclose(
+                np.asarray(a), np.asarray(b), rtol=1e-6, err_msg=name),
+                getattr(got, name), getattr(cur, name))
+    # envs whose episode did not end keep their state
+    kept = np.asarray(done) == 0
+    np.testing.assert_array_equal(np.asarray(after.env_state.obs)[kept],
+                                  np.asarray(runs.env_state.obs)[kept])

@@ -197,6 +197,9 @@ def damage(folder: Path, how: str) -> None:
         shutil.rmtree(folder / io.CHECKPOINT_DIR)
     elif how == "version":
         (folder / io.VERSION_FILE).write_text('{"pcljax": "0.0.1", "format": 1}')
+    elif how == "previous format":
+        stamp = json.loads((folder / io.VERSION_FILE).read_text())
+        (folder / io.VERSION_FILE).write_text(json.dumps({**stamp, "format": 4}))
     elif how == "unstamped":
         (folder / io.VERSION_FILE).unlink()
     elif how == "other config":
@@ -211,6 +214,7 @@ def damage(folder: Path, how: str) -> None:
     ("corrupt", "unreadable or corrupt"),
     ("missing", "has no checkpoint"),
     ("version", "written by pcljax 0.0.1"),
+    ("previous format", "(folder format 4)"),
     ("unstamped", "written by another version"),
     ("other config", "does not match this configuration"),
     ("bad config", "sac.gamma must be in [0, 1)"),
@@ -230,6 +234,9 @@ def test_damaged_folders_are_refused(runner, finished_run, tmp_path, how, match)
     for command in commands:
         refused(runner.invoke(app, command), match)
     assert snapshot(out) == before
+    if how == "previous format":  # its metrics are still read: plotting works
+        result = runner.invoke(app, ["plot", str(out), "--out", str(tmp_path / "figures")])
+        assert result.exit_code == 0, result.output
 
 
 @pytest.mark.parametrize("args, match", [

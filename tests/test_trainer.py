@@ -186,3 +186,36 @@ def test_checkpoint_round_trip(trained, tmp_path):
         if jax.dtypes.issubdtype(want.dtype, jax.dtypes.prng_key):
             got, want = jax.random.key_data(got), jax.random.key_data(want)
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+def matmuls(jaxpr, context=()):
+    """(enclosing control-flow primitives, operand shapes) of every matmul of a jaxpr."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            yield context, [v.aval.shape for v in eqn.invars]
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            yield from matmuls(sub, (*context, eqn.primitive.name))
+
+
+def test_rare_work_stays_under_real_branches(tiny_overrides):
+    """In the jaxpr of one loop iteration of 3 vmapped runs, every matmul of a goal
+    proposal (M = 37 candidates) sits in the while loop of `map_marked` inside the
+    boundary's cond, and every SAC (batch 23) and MDN (batch 29) update matmul under a
+    cond: none has become a select that computes it for every env or run at every step
+    (what a per-env `lax.cond` under `jax.vmap` turns into)."""
+    config = resolve(overrides=tiny_overrides + [
+        "num_envs=2", "sac.batch_size=23", "pcl.num_samples=37", "pcl.mdn.batch_size=29",
+        "pcl.mdn.hidden=[16]", "pcl.strategy=multiweighted"], curriculum="pcl", seeds=3)
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    state = jax.eval_shape(trainer.init, run_keys(config), hp)
+    found = {37: [], 23: [], 29: []}
+    for context, shapes in matmuls(jax.make_jaxpr(trainer._iteration)(state, hp).jaxpr):
+        for size, seen in found.items():
+            if any(size in shape for shape in shapes):
+                seen.append(context)
+    assert all(found.values()), {size: len(seen) for size, seen in found.items()}
+    for context in found[37]:
+        assert "while" in context and context.index("cond") < context.index("while"), context
+    for context in found[23] + found[29]:
+        assert "cond" in context, context
