@@ -374,19 +374,16 @@ class Trainer:
 
         reset_keys, goal_keys = jax.vmap(env_keys)(keys)  # [K, E] each
 
-        def fresh_episode(row):
-            run, env = row // E, row % E
-            cur, params, run_hp = (jax.tree.map(lambda leaf: leaf[run], tree)
-                                   for tree in (curriculum, runs.sac.actor_params, hp))
-            state = self.env.reset(reset_keys[run, env])
-            prepared = self.curriculum.prepare(cur, goal_keys[run, env], state.obs,
-                                               self.policy(params), run_hp)
+        def fresh_episode(run, keys):
+            curriculum, actor_params, run_hp = run
+            reset_key, goal_key = keys
+            state = self.env.reset(reset_key)
+            prepared = self.curriculum.prepare(curriculum, goal_key, state.obs,
+                                               self.policy(actor_params), run_hp)
             return state, prepared
 
-        row_shapes = jax.eval_shape(fresh_episode, jnp.zeros((), jnp.int32))
-        initial = jax.tree.map(lambda s: jnp.zeros((K * E, *s.shape), s.dtype), row_shapes)
-        fresh, prepared = jax.tree.map(lambda a: a.reshape(K, E, *a.shape[1:]),
-                                       map_marked(fresh_episode, done.reshape(-1), initial))
+        fresh, prepared = map_marked(fresh_episode, done, (curriculum, runs.sac.actor_params, hp),
+                                     (reset_keys, goal_keys))
         curriculum, (goals, info) = jax.vmap(self._choose_goals)(
             curriculum, prepared, goal_keys, done, hp)
         fresh = jax.vmap(jax.vmap(self.env.set_goal))(fresh, goals)

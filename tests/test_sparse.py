@@ -1,4 +1,5 @@
-"""`map_marked` against a plain select of `fn` over every row, and the work it does."""
+"""`map_marked` against a plain select of `fn` over every (run, env) pair, and the work
+it does."""
 
 import jax
 import jax.numpy as jnp
@@ -6,6 +7,8 @@ import numpy as np
 import pytest
 
 from pcljax.sparse import map_marked, pass_sizes
+
+RUNS, ENVS = 3, 4
 
 
 def test_pass_sizes():
@@ -15,36 +18,43 @@ def test_pass_sizes():
     assert pass_sizes(64) == [1, 2, 4, 8, 16, 32, 64]
 
 
-@pytest.mark.parametrize("marked", [[], [3], [0, 5, 6], list(range(9)), [1, 2, 3, 4, 5, 8]])
-def test_marked_rows_get_fn_and_the_rest_keep_their_values(marked):
-    rows = 9
-    mask = jnp.zeros(rows, bool).at[jnp.asarray(marked, jnp.int32)].set(True)
-    table = jax.random.normal(jax.random.key(0), (rows, 3))
-
-    def fn(i):
-        return {"sum": jnp.sum(table[i]) * i, "row": table[i] ** 2}
-
-    initial = {"sum": jnp.full(rows, -7.0), "row": jnp.full((rows, 3), -7.0)}
-    got = jax.jit(map_marked, static_argnums=0)(fn, mask, initial)
-    want = jax.tree.map(lambda a, b: np.where(np.asarray(mask).reshape(-1, *[1] * (a.ndim - 1)),
-                                              a, b), jax.vmap(fn)(jnp.arange(rows)), initial)
-    for name in want:
-        np.testing.assert_allclose(np.asarray(got[name]), want[name], rtol=1e-6)
+def fn(run, env):
+    """A per-pair result built from both inputs."""
+    return {"sum": jnp.sum(run["weights"] * env), "row": run["weights"] ** 2 + env[0]}
 
 
-def test_work_follows_the_marked_rows():
-    """Rows computed (counted on the host) for n marked rows of 48: exactly n, never
-    the 48 rows there are."""
-    batches = []
+def inputs():
+    per_run = {"weights": jax.random.normal(jax.random.key(0), (RUNS, 3))}
+    per_env = jax.random.normal(jax.random.key(1), (RUNS, ENVS, 3))
+    return per_run, per_env
 
-    def fn(i):
-        jax.debug.callback(lambda rows: batches.append(rows.size), i)
-        return i.astype(jnp.float32) + 1
 
-    run = jax.jit(lambda mask: map_marked(fn, mask, jnp.zeros(48)))
+@pytest.mark.parametrize("marked", [[], [3], [0, 5, 6], list(range(12)), [1, 2, 3, 4, 5, 11]])
+def test_marked_pairs_get_fn_and_the_rest_zeros(marked):
+    mask = jnp.zeros(RUNS * ENVS, bool).at[jnp.asarray(marked, jnp.int32)].set(True)
+    mask = mask.reshape(RUNS, ENVS)
+    per_run, per_env = inputs()
+    got = jax.jit(map_marked, static_argnums=0)(fn, mask, per_run, per_env)
+    every = jax.vmap(jax.vmap(fn, in_axes=(None, 0)))(per_run, per_env)
+    for name, value in every.items():
+        keep = np.asarray(mask).reshape(RUNS, ENVS, *[1] * (value.ndim - 2))
+        np.testing.assert_allclose(np.asarray(got[name]), np.where(keep, value, 0), rtol=1e-6)
+
+
+def test_work_follows_the_marked_pairs():
+    """Pairs computed (counted on the host) for n marked pairs of 6 x 8: exactly n, never
+    the 48 there are."""
+    computed = []
+
+    def counted(run, env):
+        jax.debug.callback(lambda value: computed.append(value.size), env)
+        return run + env
+
+    run = jax.jit(lambda mask: map_marked(counted, mask, jnp.arange(6.0), jnp.ones((6, 8))))
     for n in (0, 1, 3, 5, 16, 17, 40, 48):
-        batches.clear()
-        mask = jax.random.permutation(jax.random.key(n), jnp.arange(48) < n)
+        computed.clear()
+        mask = jax.random.permutation(jax.random.key(n), jnp.arange(48) < n).reshape(6, 8)
         out = jax.block_until_ready(run(mask))
-        np.testing.assert_array_equal(np.asarray(out), np.where(mask, np.arange(48) + 1, 0))
-        assert sum(batches) == n
+        want = np.where(mask, np.arange(6.0)[:, None] + 1, 0)
+        np.testing.assert_array_equal(np.asarray(out), want)
+        assert sum(computed) == n
