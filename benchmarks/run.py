@@ -14,6 +14,8 @@ Sections:
               differ in traced hyperparameters, and the loop's FLOP lower bound
   baselines   SB3 and sbx SAC (when installed: pip install -e .[baselines]) on the same
               tasks and SAC settings, against ours (uniform and PCL), as ratios
+  peers       brax's SAC (a dependency) and rejax's (pip install -e .[peers]), the JAX-native
+              SACs, on the DC motor at the same SAC settings, 1 and 16 seeds, against ours
 
 Every ratio compares rows measured in this same process. Run nothing else meanwhile.
 """
@@ -26,9 +28,12 @@ import os
 import time
 from pathlib import Path
 
-SECTIONS = ("peak", "components", "loop", "baselines")
+SECTIONS = ("peak", "components", "loop", "baselines", "peers")
 #: env steps (all runs together) timed per loop and per baseline measurement with
 #: --quick; four times as many without
+#: replay capacity of each peer: brax at ours (10^6); rejax at its own default, since its
+#: sampling cost grows with capacity (a Gumbel top-k over every slot per update)
+PEER_CAPACITY = {"brax": 1_000_000, "rejax": 131_072}
 LOOP_STEPS = {"small": 3000, "medium": 1500, "paper": 700}
 BASELINE_STEPS = {"small": 1000, "medium": 500, "paper": 700}
 BASELINE_TASKS = ("dc_motor", "PointMaze_UMaze-v3")
@@ -51,6 +56,11 @@ def parse_args() -> argparse.Namespace:
                         help="runs of the batch with differing hyperparameters (0: none)")
     parser.add_argument("--baseline-configs", nargs="+", default=["small", "medium", "paper"],
                         choices=list(LOOP_STEPS))
+    parser.add_argument("--peer-seeds", type=int, nargs="+", default=[1, 16],
+                        help="seed counts of the peers section")
+    parser.add_argument("--brax-sequential-seeds", action="store_true",
+                        help="also time brax at several seeds (its train() cannot be "
+                        "vmapped: the seeds run one after another, each compiling anew)")
     parser.add_argument("--host-devices", type=int, default=1,
                         help="CPU devices to split run batches over (XLA host devices)")
     parser.add_argument("--out", type=Path, help="result file (default "
@@ -189,6 +199,41 @@ def main() -> None:
                            "ours_pcl": "ours PCL", "sb3": "SB3", "sbx": "sbx",
                            "ours_over_sb3": "ours/SB3", "ours_over_sbx": "ours/sbx",
                            "pcl_over_sb3": "PCL/SB3", "pcl_over_sbx": "PCL/sbx"}), flush=True)
+    if "peers" in args.sections:
+        from benchmarks import peers
+
+        have = peers.available()
+        rows = []
+        for config in args.baseline_configs:
+            for seeds in args.peer_seeds:
+                row = {"config": config, "seeds": seeds}
+                for curriculum in ("uniform", "pcl"):
+                    ours = (one_run_row("dc_motor", config, curriculum) if seeds == 1 else None)
+                    ours = ours or next((r for r in loop_rows if (
+                        r["env"], r["config"], r["curriculum"], r["runs"], r["hp_batch"])
+                        == ("dc_motor", config, curriculum, seeds, False)), None)
+                    ours = ours or loop("dc_motor", config, curriculum, seeds)
+                    row[f"ours_{curriculum}"] = ours["steps_per_s"]
+                row["pcl_over_ours"] = row["ours_pcl"] / row["ours_uniform"]
+                steps = int(LOOP_STEPS[config] * scale * 4)
+                for library in peers.PEERS:
+                    if not have[library] or (library == "brax" and seeds > 1
+                                             and not args.brax_sequential_seeds):
+                        continue
+                    theirs = peers.sac_throughput(library, config, seeds, steps,
+                                                  capacity=PEER_CAPACITY[library])
+                    row[library] = theirs["steps_per_s"]
+                    row[f"ours_over_{library}"] = row["ours_uniform"] / theirs["steps_per_s"]
+                    row.setdefault("notes", {})[library] = theirs["notes"]
+                rows.append(row)
+                result["peers"] = rows
+                save()
+        print(table(rows, {"config": "config", "seeds": "seeds", "ours_uniform": "ours SAC",
+                           "ours_pcl": "ours PCL", "brax": "brax SAC", "rejax": "rejax SAC",
+                           "ours_over_brax": "ours/brax", "ours_over_rejax": "ours/rejax",
+                           "pcl_over_ours": "PCL/ours SAC"}), flush=True)
+        if not have["rejax"]:
+            print("peers: rejax is not installed (pip install -e .[peers])")
     save()
     print(f"\nwrote {out}")
 
