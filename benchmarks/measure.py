@@ -212,13 +212,25 @@ class LoopProgram(NamedTuple):
         """One chunk of `iterations` loop iterations."""
         return self.compiled(state, self.hp)
 
-    def warm(self):
-        """A fresh state, run until learning has been on for a full chunk."""
+    def warm(self, desynchronise: bool = False):
+        """A fresh state, run until learning has been on for a full chunk.
+
+        `desynchronise`: then set each env's step count within its episode at random, so
+        episodes end at different steps, as success makes them do in training (runs
+        that start together otherwise all time out at the same steps)."""
         config, trainer = self.config, self.trainer
         state = jax.jit(trainer.init)(self.keys, self.hp)
         while int(state.env_steps) < (trainer.learning_starts
                                       + self.iterations * config.num_envs):
             state, _ = self.step(state)
+        if desynchronise:
+            env_state = state.runs.env_state
+            steps = env_state.info["steps"]
+            offset = jax.random.randint(jax.random.key(0), steps.shape, 0,
+                                        trainer.env.episode_length).astype(steps.dtype)
+            env_state = env_state.replace(info={**env_state.info, "steps": offset})
+            state = state._replace(runs=state.runs._replace(env_state=env_state))
+            state, _ = self.step(state)  # the chunk in which the offsets take hold
         return jax.block_until_ready(state)
 
 
@@ -249,20 +261,20 @@ def loop_program(env: str, curriculum: str, config_name: str, seeds: int,
 
 def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
                     total_steps: int, hp_batch: Callable | None = None,
-                    extra: tuple[str, ...] = ()) -> dict:
+                    extra: tuple[str, ...] = (), desynchronise: bool = False) -> dict:
     """Aggregate env steps/s of the training loop (coverage evaluation excluded) over
     about `total_steps` env steps of all `seeds` runs, once learning has started
-    (arguments as `loop_program`'s)."""
+    (arguments as `loop_program`'s; `desynchronise` as `LoopProgram.warm`'s)."""
     program = loop_program(env, curriculum, config_name, seeds, total_steps, hp_batch, extra)
     config, trainer = program.config, program.trainer
-    state = program.warm()
+    state = program.warm(desynchronise)
     t0 = time.perf_counter()
     state, metrics = program.step(state)
     jax.block_until_ready((state, metrics))
     seconds = time.perf_counter() - t0
     steps = seeds * program.iterations * config.num_envs
     return {"env": env, "config": config_name, "curriculum": curriculum, "runs": seeds,
-            "hp_batch": hp_batch is not None,
+            "hp_batch": hp_batch is not None, "desynchronised": desynchronise,
             "run_updates": "sequential" if trainer.updates_sequentially(seeds) else "vmapped",
             "steps_per_s": steps / seconds,
             "per_run_steps_per_s": steps / seconds / seeds, "compile_s": program.compile_s,

@@ -52,6 +52,10 @@ def parse_args() -> argparse.Namespace:
                         choices=list(LOOP_STEPS), help="SAC settings of the loop section")
     parser.add_argument("--runs", type=int, nargs="+", default=[1, 4, 16],
                         help="batch sizes (vmapped seeds) of the loop section")
+    parser.add_argument("--desynchronise", action="store_true",
+                        help="loop rows of several runs also once with episodes ending at "
+                        "different steps (as success makes them), where goal proposals "
+                        "are no longer batched by a shared time limit")
     parser.add_argument("--hp-batch", type=int, default=4,
                         help="runs of the batch with differing hyperparameters (0: none)")
     parser.add_argument("--baseline-configs", nargs="+", default=["small", "medium", "paper"],
@@ -127,16 +131,23 @@ def main() -> None:
 
     loop_rows: list[dict] = []
 
+    def measured_row(env: str, config: str, curriculum: str, runs: int) -> dict | None:
+        """The plain row (same hyperparameters, episodes as they fall) already measured."""
+        return next((r for r in loop_rows if (
+            r["env"], r["config"], r["curriculum"], r["runs"], r["hp_batch"], r["extra"],
+            r["desynchronised"]) == (env, config, curriculum, runs, False, [], False)), None)
+
     def one_run_row(env: str, config: str, curriculum: str) -> dict | None:
         """The plain single-run row already measured for this env/config/curriculum."""
-        return next((r for r in loop_rows if (r["env"], r["config"], r["curriculum"], r["runs"],
-                     r["hp_batch"]) == (env, config, curriculum, 1, False)), None)
+        return measured_row(env, config, curriculum, 1)
 
     def loop(env: str, config: str, curriculum: str, runs: int, spread: bool = False,
-             extra: tuple[str, ...] = ()):
+             extra: tuple[str, ...] = (), desynchronise: bool = False):
         hp_batch = (lambda c: spread_hyperparameters(c, runs)) if spread else None
         row = measure.loop_throughput(env, curriculum, config, runs,
-                                      int(LOOP_STEPS[config] * scale * 4), hp_batch, extra)
+                                      int(LOOP_STEPS[config] * scale * 4), hp_batch, extra,
+                                      desynchronise)
+        row["extra"] = list(extra)
         bound = measure.flops_per_env_step(costs(env, config), row)  # NaN if uncounted
         row["bound_steps_per_s"] = peak["matmul_peak_gflops"] * 1e9 / bound
         row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]
@@ -156,6 +167,8 @@ def main() -> None:
                 for curriculum in ("uniform", "pcl"):
                     for runs in args.runs:
                         loop(env, config, curriculum, runs)
+                        if args.desynchronise and runs > 1:
+                            loop(env, config, curriculum, runs, desynchronise=True)
                     if curriculum == "pcl" and args.hp_batch and env == args.envs[0]:
                         loop(env, config, curriculum, args.hp_batch, spread=True)
                     if (config == "paper" and curriculum == "uniform" and env == args.envs[0]
@@ -208,11 +221,8 @@ def main() -> None:
             for seeds in args.peer_seeds:
                 row = {"config": config, "seeds": seeds}
                 for curriculum in ("uniform", "pcl"):
-                    ours = (one_run_row("dc_motor", config, curriculum) if seeds == 1 else None)
-                    ours = ours or next((r for r in loop_rows if (
-                        r["env"], r["config"], r["curriculum"], r["runs"], r["hp_batch"])
-                        == ("dc_motor", config, curriculum, seeds, False)), None)
-                    ours = ours or loop("dc_motor", config, curriculum, seeds)
+                    ours = (measured_row("dc_motor", config, curriculum, seeds)
+                            or loop("dc_motor", config, curriculum, seeds))
                     row[f"ours_{curriculum}"] = ours["steps_per_s"]
                 row["pcl_over_ours"] = row["ours_pcl"] / row["ours_uniform"]
                 steps = int(LOOP_STEPS[config] * scale * 4)
@@ -239,7 +249,8 @@ def main() -> None:
 
 
 LOOP_COLUMNS = {"env": "env", "config": "config", "curriculum": "curriculum",
-                "runs": "runs", "hp_batch": "varied hp", "run_updates": "run updates",
+                "runs": "runs", "hp_batch": "varied hp", "desynchronised": "desync",
+                "run_updates": "run updates",
                 "steps_per_s": "env steps/s",
                 "per_run_steps_per_s": "per run", "vs_one_run": "vs 1 run",
                 "compile_s": "compile s", "bound_steps_per_s": "FLOP bound steps/s",
