@@ -9,11 +9,14 @@ model, pick new goals, evaluate coverage — all inside one `lax.scan`.
     state, metrics = trainer.chunk(state, hp, iterations) # `iterations` loop steps, then eval
     state, metrics = trainer.train(keys, hp)              # the whole run, one scan
 
-Per-run work is `jax.vmap`-ed inside; work that is rare — goal proposal at episode
-boundaries, SAC and model updates on their schedules — sits under a `lax.cond` whose
-predicate is reduced over the run axis, so it is a real branch (not a select) even
-with many runs in one program. One loop iteration advances every parallel env of every
-run by one step; step counts in the config are env steps per run (over its envs).
+Per-run work is `jax.vmap`-ed inside; work that is rare — episode boundaries, SAC and
+model updates on their schedules — sits under a `lax.cond` whose predicate is reduced
+over the run axis, so it is a real branch (not a select) even with many runs in one
+program. Inside a boundary, resets and the costly part of goal proposals run only for
+the (run, env) pairs whose episode ended (`sparse.map_marked`), since a per-env cond
+under `vmap` would compute them for every env of every run. One loop iteration
+advances every parallel env of every run by one step; step counts in the config are
+env steps per run (over its envs).
 """
 
 from __future__ import annotations
