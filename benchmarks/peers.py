@@ -82,6 +82,17 @@ def _agent_view(state: State):
     return GymGoalEnv._view(state)[1]
 
 
+def _row(notes: list[str], train_every: int, num_envs: int, batching: str, timed_steps: int,
+         seconds: float, compile_s: float, settings: dict) -> dict:
+    """A peer's measurement row; with parallel envs standing in for `train_every`, a note
+    saying how (`batching`: the library's update schedule)."""
+    if num_envs > 1:
+        notes = [notes[0], f"train_every={train_every}: num_envs={num_envs} parallel envs, "
+                 f"{batching}; ours: 1 env, one update per train_every steps)", *notes[1:]]
+    return {"steps_per_s": timed_steps / seconds, "timed_steps": timed_steps,
+            "compile_s": compile_s, "notes": "; ".join(notes), "settings": settings}
+
+
 # --------------------------------------------------------------------------- brax
 class BraxGoalEnv(Env):
     """One of our goal envs as a plain brax `Env` for brax's training wrappers.
@@ -184,12 +195,8 @@ def _brax_throughput(hidden, batch_size, train_every, seeds, steps, capacity) ->
              "temperature: learned at brax's fixed 3e-4, initial 1, target entropy -|A|/2",
              "twin critics: two separate MLPs; observation statistics updated every step "
              "(unused: normalize_observations=False)", "no HER"]
-    if num_envs > 1:
-        notes.insert(1, f"train_every={train_every}: num_envs={num_envs} parallel envs, "
-                        "grad_updates_per_step=1 (brax updates per batch of num_envs env "
-                        "steps; ours: 1 env, one update per train_every steps)")
-    return {"steps_per_s": timed_steps / seconds, "timed_steps": timed_steps,
-            "compile_s": compile_s, "notes": "; ".join(notes), "settings": settings}
+    return _row(notes, train_every, num_envs, "grad_updates_per_step=1 (brax updates per "
+                "batch of num_envs env steps", timed_steps, seconds, compile_s, settings)
 
 
 # -------------------------------------------------------------------------- rejax
@@ -290,12 +297,8 @@ def _rejax_throughput(hidden, batch_size, train_every, seeds, steps, capacity) -
              "timeouts treated as terminal (critic target uses 1 - done)",
              "temperature: learned at 1e-3, initial 1, target entropy -|A|",
              "evaluation: eval_callback replaced by a no-op", "no HER"]
-    if num_envs > 1:
-        notes.insert(1, f"train_every={train_every}: num_envs={num_envs} parallel envs, "
-                        "num_epochs=1 (rejax updates per batch of num_envs env steps; "
-                        "ours: 1 env, one update per train_every steps)")
-    return {"steps_per_s": timed_steps / seconds, "timed_steps": timed_steps,
-            "compile_s": compile_s, "notes": "; ".join(notes), "settings": settings}
+    return _row(notes, train_every, num_envs, "num_epochs=1 (rejax updates per batch of "
+                "num_envs env steps", timed_steps, seconds, compile_s, settings)
 
 
 def sac_throughput(library: str, config_name: str, seeds: int, steps: int,
