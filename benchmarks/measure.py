@@ -255,8 +255,8 @@ def loop_program(env: str, curriculum: str, config_name: str, seeds: int,
     state = jax.jit(trainer.init)(keys, hp)
     chunk = jax.jit(trainer.chunk, static_argnums=(2, 3), donate_argnums=0)
     compiled = chunk.lower(state, hp, iterations, False).compile()
-    return LoopProgram(config, trainer, hp, keys, iterations,
-                       lambda state, hp: compiled(state, hp), time.perf_counter() - t0)
+    return LoopProgram(config, trainer, hp, keys, iterations, compiled,
+                       time.perf_counter() - t0)
 
 
 def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
@@ -274,7 +274,8 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
     seconds = time.perf_counter() - t0
     steps = seeds * program.iterations * config.num_envs
     return {"env": env, "config": config_name, "curriculum": curriculum, "runs": seeds,
-            "hp_batch": hp_batch is not None, "desynchronised": desynchronise,
+            "hp_batch": hp_batch is not None, "extra": list(extra),
+            "desynchronised": desynchronise,
             "run_updates": "sequential" if trainer.updates_sequentially(seeds) else "vmapped",
             "steps_per_s": steps / seconds,
             "per_run_steps_per_s": steps / seconds / seeds, "compile_s": program.compile_s,

@@ -29,11 +29,11 @@ import time
 from pathlib import Path
 
 SECTIONS = ("peak", "components", "loop", "baselines", "peers")
-#: env steps (all runs together) timed per loop and per baseline measurement with
-#: --quick; four times as many without
 #: replay capacity of each peer: brax at ours (10^6); rejax at its own default, since its
 #: sampling cost grows with capacity (a Gumbel top-k over every slot per update)
 PEER_CAPACITY = {"brax": 1_000_000, "rejax": 131_072}
+#: env steps (all runs together) timed per loop and per baseline measurement with
+#: --quick; four times as many without
 LOOP_STEPS = {"small": 3000, "medium": 1500, "paper": 700}
 BASELINE_STEPS = {"small": 1000, "medium": 500, "paper": 700}
 BASELINE_TASKS = ("dc_motor", "PointMaze_UMaze-v3")
@@ -147,7 +147,6 @@ def main() -> None:
         row = measure.loop_throughput(env, curriculum, config, runs,
                                       int(LOOP_STEPS[config] * scale * 4), hp_batch, extra,
                                       desynchronise)
-        row["extra"] = list(extra)
         bound = measure.flops_per_env_step(costs(env, config), row)  # NaN if uncounted
         row["bound_steps_per_s"] = peak["matmul_peak_gflops"] * 1e9 / bound
         row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]

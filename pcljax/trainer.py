@@ -217,10 +217,8 @@ class Trainer:
         def per_env(cur, inputs):
             needed, prepared, key = inputs
             chosen, goal, info = self.curriculum.choose(cur, prepared, key, hp)
-            cur = jax.tree.map(lambda a, b: jnp.where(needed, a, b), chosen, cur)
-            goal = jnp.where(needed, goal, 0.0)
-            info = jax.tree.map(lambda a, b: jnp.where(needed, a, b), info, template)
-            return cur, (goal, info)
+            return where_tree(needed, chosen, cur), (jnp.where(needed, goal, 0.0),
+                                                     where_tree(needed, info, template))
 
         return jax.lax.scan(per_env, curriculum, (mask, prepared, keys))
 
@@ -426,6 +424,7 @@ class Trainer:
         # new exploration noise, drawn from the policy before this call's updates
         every = self.config.sac.gsde_resample_every
         redraw_now = train_now if every is None else iteration % every == 0
+
         def redraw(exploration):
             return jax.vmap(self.sac.policy.redraw)(
                 exploration, runs.sac.actor_params,
