@@ -21,7 +21,9 @@ import jax
 import jax.numpy as jnp
 
 from pcljax.config import resolve
-from pcljax.trainer import make_train, run_keys, shard_runs, stack_hyperparameters
+from pcljax.loop import ChunkResult, Program, drive
+from pcljax.runs import run_keys, shard_runs, stack_hyperparameters
+from pcljax.trainer import make_train
 
 #: SAC settings compared across libraries: (hidden layers, batch size, env steps per update)
 SAC_SETTINGS = {
@@ -127,23 +129,23 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
     """Time, FLOPs and fraction of the matmul peak of the SAC update, the MDN update, one
     goal proposal and one acting step (per env), each at `config_name` on `env` (one run)."""
     config, trainer, run, hp = _one_run(env, "pcl", overrides(config_name))
-    sac, cur = trainer.sac, trainer.curriculum
-    B, Bm = config.sac.batch_size, config.pcl.mdn.batch_size
+    agent, cur = trainer.agent, trainer.curriculum
+    B, Bm = trainer.settings.batch_size, config.pcl.mdn.batch_size
     obs, goal = trainer.obs_size, trainer.env.goal_size
     action = trainer.env.action_size
     keys = jax.random.split(jax.random.key(1), 6)
-    sac_batch = {"x": jax.random.normal(keys[0], (B, obs + goal)),
+    agent_batch = {"x": jax.random.normal(keys[0], (B, obs + goal)),
                  "action": jax.random.uniform(keys[1], (B, action), minval=-1, maxval=1),
                  "reward": jnp.zeros(B), "next_x": jax.random.normal(keys[2], (B, obs + goal)),
                  "terminal": jnp.zeros(B)}
     mdn_batch = {"obs": jax.random.normal(keys[3], (Bm, obs)),
                  "action": jax.random.uniform(keys[4], (Bm, action), minval=-1, maxval=1),
                  "goal": jax.random.normal(keys[5], (Bm, goal))}
-    policy = trainer.policy(run.sac.actor_params)
+    policy = trainer.policy(run.agent.actor_params)
     s0 = run.env_state.obs[0]
 
-    def sac_update(state, key):
-        return sac.update(state, sac_batch, key, hp["sac"])[0]
+    def agent_update(state, key):
+        return agent.update(state, agent_batch, key, hp[config.agent])[0]
 
     def mdn_update(state, key):
         return cur.model.update(state, mdn_batch, key, hp["mdn"])[0]
@@ -155,13 +157,14 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
 
     def act(params, key):
         x = jnp.concatenate([run.env_state.obs, run.env_state.info["goal"]], axis=-1)
-        return sac.sample_action(params, x + 1e-3 * jax.random.normal(key, x.shape), key)[0]
+        return agent.explore(params, x + 1e-3 * jax.random.normal(key, x.shape),
+                             run.exploration, key)
 
     rows = []
-    for name, fn, arg, carries in (("sac_update", sac_update, run.sac, True),
+    for name, fn, arg, carries in ((f"{config.agent}_update", agent_update, run.agent, True),
                                    ("mdn_update", mdn_update, run.curriculum.mdn, True),
                                    ("goal_proposal", proposal, run.curriculum, False),
-                                   ("act", act, run.sac.actor_params, False)):
+                                   ("act", act, run.agent.actor_params, False)):
         flops = matmul_flops(fn, arg, jax.random.key(0))
         if name == "act":
             flops /= config.num_envs  # per env step
@@ -189,7 +192,8 @@ def flops_per_env_step(components: list, loop: dict) -> float:
     a proposal per episode and the acting step."""
     by_name = {row["component"]: row["gflop"] * 1e9 for row in components}
     every = loop["schedule"]
-    flops = (by_name["sac_update"] * every["gradient_steps"] / every["sac_train_every"]
+    agent_update = by_name[f"{loop.get('agent', 'sac')}_update"]
+    flops = (agent_update * every["gradient_steps"] / every["sac_train_every"]
              + by_name["act"])
     if loop["curriculum"] == "pcl":
         flops += (by_name["mdn_update"] / every["mdn_train_every"]
@@ -198,19 +202,30 @@ def flops_per_env_step(components: list, loop: dict) -> float:
 
 
 class LoopProgram(NamedTuple):
-    """A compiled chunk of the training loop (no evaluation) and what it was built from."""
+    """The training loop's program (chunks without evaluation, donating their input
+    state) and what it was built from."""
 
     config: Any
-    trainer: Any
+    program: Program
     hp: dict
     keys: jax.Array
     iterations: int
-    compiled: Callable
     compile_s: float
+
+    @property
+    def trainer(self):
+        return self.program.trainer
 
     def step(self, state):
         """One chunk of `iterations` loop iterations."""
-        return self.compiled(state, self.hp)
+        return self.program.compiled(state, self.hp, self.iterations, False)(state, self.hp)
+
+    def timed(self, state) -> ChunkResult:
+        """One chunk through the host loop (`loop.drive`), its seconds measured there."""
+        results = []
+        drive(self.program, state, self.hp, [self.iterations], 0, [results.append],
+              evaluate=False)
+        return results[0]
 
     def warm(self, desynchronise: bool = False):
         """A fresh state, run until learning has been on for a full chunk.
@@ -219,7 +234,7 @@ class LoopProgram(NamedTuple):
         episodes end at different steps, as success makes them do in training (runs
         that start together otherwise all time out at the same steps)."""
         config, trainer = self.config, self.trainer
-        state = jax.jit(trainer.init)(self.keys, self.hp)
+        state = self.program.init(self.keys, self.hp)
         while int(state.env_steps) < (trainer.learning_starts
                                       + self.iterations * config.num_envs):
             state, _ = self.step(state)
@@ -252,11 +267,9 @@ def loop_program(env: str, curriculum: str, config_name: str, seeds: int,
     hp = shard_runs(hp_batch(config) if hp_batch else stack_hyperparameters(config), seeds)
     keys = shard_runs(run_keys(config), seeds)
     t0 = time.perf_counter()
-    state = jax.jit(trainer.init)(keys, hp)
-    chunk = jax.jit(trainer.chunk, static_argnums=(2, 3), donate_argnums=0)
-    compiled = chunk.lower(state, hp, iterations, False).compile()
-    return LoopProgram(config, trainer, hp, keys, iterations, compiled,
-                       time.perf_counter() - t0)
+    program = Program(trainer, donate=True)
+    program.compiled(program.init(keys, hp), hp, iterations, False)
+    return LoopProgram(config, program, hp, keys, iterations, time.perf_counter() - t0)
 
 
 def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
@@ -267,11 +280,7 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
     (arguments as `loop_program`'s; `desynchronise` as `LoopProgram.warm`'s)."""
     program = loop_program(env, curriculum, config_name, seeds, total_steps, hp_batch, extra)
     config, trainer = program.config, program.trainer
-    state = program.warm(desynchronise)
-    t0 = time.perf_counter()
-    state, metrics = program.step(state)
-    jax.block_until_ready((state, metrics))
-    seconds = time.perf_counter() - t0
+    seconds = program.timed(program.warm(desynchronise)).seconds
     steps = seeds * program.iterations * config.num_envs
     return {"env": env, "config": config_name, "curriculum": curriculum, "runs": seeds,
             "hp_batch": hp_batch is not None, "extra": list(extra),
@@ -280,8 +289,10 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
             "steps_per_s": steps / seconds,
             "per_run_steps_per_s": steps / seconds / seeds, "compile_s": program.compile_s,
             "timed_steps": steps, "devices": len(jax.local_devices()),
-            "schedule": {"sac_train_every": config.sac.train_every,
-                         "gradient_steps": config.sac.gradient_steps,
+            "agent": config.agent,
+            # "sac_train_every": the agent's, named as in earlier result files
+            "schedule": {"sac_train_every": trainer.settings.train_every,
+                         "gradient_steps": trainer.settings.gradient_steps,
                          "mdn_train_every": config.pcl.mdn.train_every,
                          "num_envs": config.num_envs,
                          "episode_length": trainer.env.episode_length}}

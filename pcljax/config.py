@@ -15,9 +15,10 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, NamedTuple
 
 import jax.numpy as jnp
 
@@ -26,29 +27,53 @@ class ConfigError(ValueError):
     """A configuration that cannot run; the message says which field and why."""
 
 
+class Condition(NamedTuple):
+    """When a config value acts: `holds(config)`, else it has no effect "without
+    {needs}"."""
+
+    holds: Callable[[Any], bool]
+    needs: str
+
+
+def traced(default: float, when: Condition | None = None) -> Any:
+    """A numeric hyperparameter that enters the compiled program as a traced value (so
+    runs that differ in it share one program: `vary`, sweeps); `when`: the static
+    setting it needs to act, beyond its section's `WHEN`."""
+    return field(default=default, metadata={"traced": True, "when": when})
+
+
 @dataclass(frozen=True)
-class SACConfig:
+class AgentConfig:
+    """What every agent's section holds: its networks and its update schedule."""
+
     hidden: tuple[int, ...] = (256, 256)
     batch_size: int = 256
     #: the paper's tuned SAC rates were 8e-4 to 1e-3
-    learning_rate: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.005
-    #: 0.1 rather than 1: with ~10^4 updates in a 150k-step run, a temperature starting
-    #: at 1 is still too high to let the policy become precise when the run ends
-    init_temperature: float = 0.1
-    learn_temperature: bool = True
-    #: None: the env's suggestion (-|A| for most; the DC motor asks for precise actions)
-    target_entropy: float | None = None
+    learning_rate: float = traced(1e-3)
+    gamma: float = traced(0.99)
+    tau: float = traced(0.005)
     #: env steps (per env) of uniformly random actions before the policy acts and learns
     warmup_steps: int = 5000
     #: env steps each warm-up random action is held. 1 gives i.i.d. uniform actions (as
     #: SB3); they never hold the DC motor's speed for the 10 steps success needs, so no
-    #: episode (even relabelled) succeeds and SAC learns nothing
+    #: episode (even relabelled) succeeds and the agent learns nothing
     warmup_action_repeat: int = 50
     #: `gradient_steps` updates every `train_every` env steps (the paper tuned 6-16)
     train_every: int = 8
     gradient_steps: int = 1
+
+
+@dataclass(frozen=True)
+class SACConfig(AgentConfig):
+    """Soft actor-critic (`pcljax.sac`), the default agent."""
+
+    WHEN: ClassVar[Condition] = Condition(lambda c: c.agent == "sac", "agent sac")
+    #: 0.1 rather than 1: with ~10^4 updates in a 150k-step run, a temperature starting
+    #: at 1 is still too high to let the policy become precise when the run ends
+    init_temperature: float = traced(0.1)
+    learn_temperature: bool = True
+    #: None: the env's suggestion (-|A| for most; the DC motor asks for precise actions)
+    target_entropy: float | None = None
     #: the behaviour policy's noise (`pcljax.exploration`): "gaussian" (i.i.d. per step)
     #: or "gsde" (SB3's generalised state-dependent exploration, as the authors ran)
     exploration: str = "gaussian"
@@ -63,13 +88,27 @@ class SACConfig:
 
 
 @dataclass(frozen=True)
+class TD3Config(AgentConfig):
+    """Twin delayed DDPG (Fujimoto et al. 2018; `pcljax.td3`)."""
+
+    WHEN: ClassVar[Condition] = Condition(lambda c: c.agent == "td3", "agent td3")
+    #: std of the Gaussian noise added to the behaviour actions
+    action_noise: float = traced(0.1)
+    #: target policy smoothing: std of the noise on the target action, and its clip
+    target_noise: float = traced(0.2)
+    target_noise_clip: float = traced(0.5)
+    #: critic updates per actor (and target network) update
+    policy_delay: int = 2
+
+
+@dataclass(frozen=True)
 class ReplayConfig:
     #: transitions stored per run (over all its parallel envs)
     capacity: int = 1_000_000
     #: fraction of each SAC batch relabelled with a future achieved goal (HER "future",
     #: k = 4). On by default: under sparse rewards and a held success rule SAC without
     #: it saw no reward in 150k DC-motor steps; set 0 for the paper's plain SAC
-    her_ratio: float = 0.8
+    her_ratio: float = traced(0.8)
 
 
 @dataclass(frozen=True)
@@ -85,23 +124,30 @@ class MDNConfig:
     min_scale: float = 1e-3
     #: sgd or adam
     optimizer: str = "adam"
-    learning_rate: float = 1e-3
+    learning_rate: float = traced(1e-3)
     max_grad_norm: float = 10.0
     batch_size: int = 256
     #: env steps (per run) between MDN updates
     train_every: int = 4
     #: "future": f(s_{t+k}) of the same episode (eq. 3); "next": f(s_{t+1})
     target: str = "future"
-    lambda1: float = 1.0
-    lambda2: float = 0.1
-    lambda3: float = 1.0
+    lambda1: float = traced(1.0)
+    lambda2: float = traced(0.1)
+    lambda3: float = traced(1.0)
     #: Monte-Carlo samples per input for the KL term
     kl_samples: int = 16
+
+
+MULTIWEIGHTED = Condition(lambda c: c.pcl.strategy == "multiweighted",
+                          "pcl.strategy multiweighted")
+ADAPTIVE = Condition(lambda c: c.pcl.adaptive_quantiles, "pcl.adaptive_quantiles")
 
 
 @dataclass(frozen=True)
 class PCLConfig:
     """Goal proposal, filtering and selection (Algorithm 1, sections 3.1-3.2)."""
+
+    WHEN: ClassVar[Condition] = Condition(lambda c: c.curriculum == "pcl", "curriculum pcl")
 
     #: uniform, weighted or multiweighted
     strategy: str = "uniform"
@@ -114,25 +160,25 @@ class PCLConfig:
     score: str = "box"
     #: half-width eps of the box C; None: the env's success tolerance
     box_half_width: float | None = None
-    q_lower: float = 0.2
-    q_upper: float = 0.9
+    q_lower: float = traced(0.2)
+    q_upper: float = traced(0.9)
     #: episodes with uniform goals before the MDN proposes
     warmup_episodes: int = 20
-    beta1: float = 1.0
-    beta2: float = 1.0
-    beta3: float = 1.0
+    beta1: float = traced(1.0, MULTIWEIGHTED)
+    beta2: float = traced(1.0, MULTIWEIGHTED)
+    beta3: float = traced(1.0, MULTIWEIGHTED)
     #: chosen goals remembered for the novelty term
     recent_goals: int = 50
     #: adaptive quantiles: outcome window N, target success rate, streak base alpha,
     #: step lambda, and the bounds each quantile is clamped to
     window: int = 20
-    success_target: float = 0.5
-    alpha: float = 1.05
-    quantile_lr: float = 0.01
-    q_lower_min: float = 0.0
-    q_lower_max: float = 0.6
-    q_upper_min: float = 0.61
-    q_upper_max: float = 1.0
+    success_target: float = traced(0.5, ADAPTIVE)
+    alpha: float = traced(1.05, ADAPTIVE)
+    quantile_lr: float = traced(0.01, ADAPTIVE)
+    q_lower_min: float = traced(0.0, ADAPTIVE)
+    q_lower_max: float = traced(0.6, ADAPTIVE)
+    q_upper_min: float = traced(0.61, ADAPTIVE)
+    q_upper_max: float = traced(1.0, ADAPTIVE)
     mdn: MDNConfig = field(default_factory=MDNConfig)
 
 
@@ -142,6 +188,8 @@ class TrainConfig:
     #: constructor arguments of the env, e.g. {"success_tolerance": 0.025}
     env_options: dict = field(default_factory=dict)
     curriculum: str = "uniform"
+    #: the agent (`pcljax.agent`): "sac" or "td3"; its settings are the section of that name
+    agent: str = "sac"
     #: env steps per run (summed over its parallel envs)
     steps: int = 150_000
     seeds: int = 1
@@ -164,6 +212,7 @@ class TrainConfig:
     #: noise every step for the Gaussian). Attempts per goal: env_options.eval_attempts
     eval_policy: str = "deterministic"
     sac: SACConfig = field(default_factory=SACConfig)
+    td3: TD3Config = field(default_factory=TD3Config)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     pcl: PCLConfig = field(default_factory=PCLConfig)
     #: traced hyperparameters to vary across runs, e.g. {"sac.learning_rate": [1e-3, 3e-4]}:
@@ -176,30 +225,39 @@ class TrainConfig:
         return self.seeds * math.prod(len(values) for values in self.vary.values())
 
 
-#: dotted names of the values that enter the compiled program as traced arrays
-TRACED = (
-    "sac.learning_rate",
-    "sac.gamma",
-    "sac.tau",
-    "sac.init_temperature",
-    "replay.her_ratio",
-    "pcl.q_lower",
-    "pcl.q_upper",
-    "pcl.beta1",
-    "pcl.beta2",
-    "pcl.beta3",
-    "pcl.success_target",
-    "pcl.alpha",
-    "pcl.quantile_lr",
-    "pcl.q_lower_min",
-    "pcl.q_lower_max",
-    "pcl.q_upper_min",
-    "pcl.q_upper_max",
-    "pcl.mdn.learning_rate",
-    "pcl.mdn.lambda1",
-    "pcl.mdn.lambda2",
-    "pcl.mdn.lambda3",
-)
+def _field_types(cls: type) -> dict[str, Any]:
+    """The annotated type of each field of a config class (class variables left out)."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _fields(cls: type, prefix: str = "",
+            conditions: tuple[Condition, ...] = ()) -> Iterator[tuple[str, Any, tuple]]:
+    """(dotted name, field, the conditions under which it acts) of every value field of
+    a config class, sections walked depth first."""
+    for f in dataclasses.fields(cls):
+        annotation = _field_types(cls)[f.name]
+        if dataclasses.is_dataclass(annotation):
+            when = getattr(annotation, "WHEN", None)
+            yield from _fields(annotation, f"{prefix}{f.name}.",
+                               conditions + ((when,) if when else ()))
+        else:
+            own = f.metadata.get("when")
+            yield f"{prefix}{f.name}", f, conditions + ((own,) if own else ())
+
+
+#: dotted names of the values that enter the compiled program as traced arrays (the
+#: fields declared with `traced`)
+TRACED = tuple(name for name, f, _ in _fields(TrainConfig) if f.metadata.get("traced"))
+
+
+def inactive_reason(config: TrainConfig, dotted: str) -> str | None:
+    """None if the value `dotted` acts under `config`'s static choices, else what it
+    needs ("curriculum pcl")."""
+    for name, _, conditions in _fields(TrainConfig):
+        if name == dotted:
+            return next((c.needs for c in conditions if not c.holds(config)), None)
+    raise ConfigError(f"unknown config key {dotted!r}")
 
 
 def get(config: Any, dotted: str) -> Any:
@@ -275,10 +333,6 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value
     raise ConfigError(f"{where}: unsupported field type {annotation!r}")
-
-
-def _field_types(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
 
 
 def from_dict(data: dict, cls: type = TrainConfig, prefix: str = "") -> Any:
@@ -442,16 +496,6 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     return data
 
 
-#: varied names that only act under a static setting: (predicate, what it needs)
-VARY_NEEDS = {
-    "pcl.": (lambda c: c.curriculum == "pcl", "curriculum pcl"),
-    "pcl.beta": (lambda c: c.pcl.strategy == "multiweighted", "pcl.strategy multiweighted"),
-    **{f"pcl.{name}": (lambda c: c.pcl.adaptive_quantiles, "pcl.adaptive_quantiles")
-       for name in ("success_target", "alpha", "quantile_lr", "q_lower_min", "q_lower_max",
-                    "q_upper_min", "q_upper_max")},
-}
-
-
 def validate_vary(config: TrainConfig) -> None:
     """`vary` names traced hyperparameters that act in this config, each with a list of
     distinct finite numbers."""
@@ -468,9 +512,31 @@ def validate_vary(config: TrainConfig) -> None:
                               f"got {values!r}")
         if len(set(values)) != len(values):
             raise ConfigError(f"vary.{name}: values repeat in {values!r}")
-        for prefix, (acts, needs) in VARY_NEEDS.items():
-            if name.startswith(prefix) and not acts(config):
-                raise ConfigError(f"vary: {name} has no effect without {needs}")
+        needs = inactive_reason(config, name)
+        if needs is not None:
+            raise ConfigError(f"vary: {name} has no effect without {needs}")
+
+
+def _validate_agent(name: str, agent: AgentConfig, capacity: int,
+                    require: Callable[[bool, str], None]) -> None:
+    """The checks every agent section must pass (`name`: the section)."""
+    require(len(agent.hidden) > 0 and all(w > 0 for w in agent.hidden),
+            f"{name}.hidden must be positive layer widths, got {list(agent.hidden)}")
+    require(agent.batch_size > 0, f"{name}.batch_size must be > 0, got {agent.batch_size}")
+    require(agent.learning_rate > 0,
+            f"{name}.learning_rate must be > 0, got {agent.learning_rate}")
+    require(0 <= agent.gamma < 1, f"{name}.gamma must be in [0, 1), got {agent.gamma}")
+    require(0 < agent.tau <= 1, f"{name}.tau must be in (0, 1], got {agent.tau}")
+    require(agent.warmup_steps >= 0,
+            f"{name}.warmup_steps must be >= 0, got {agent.warmup_steps}")
+    require(agent.warmup_action_repeat > 0,
+            f"{name}.warmup_action_repeat must be > 0, got {agent.warmup_action_repeat}")
+    require(agent.train_every > 0, f"{name}.train_every must be > 0, got {agent.train_every}")
+    require(agent.gradient_steps > 0,
+            f"{name}.gradient_steps must be > 0, got {agent.gradient_steps}")
+    require(agent.batch_size <= capacity,
+            f"{name}.batch_size ({agent.batch_size}) is larger than replay.capacity "
+            f"({capacity})")
 
 
 def validate(config: TrainConfig) -> TrainConfig:
@@ -495,19 +561,14 @@ def validate(config: TrainConfig) -> TrainConfig:
             f"checkpoint_every must be > 0, got {config.checkpoint_every}")
     require(config.run_updates in ("auto", "vmapped", "sequential"),
             f"run_updates must be auto, vmapped or sequential, got {config.run_updates!r}")
-    require(len(sac.hidden) > 0 and all(w > 0 for w in sac.hidden),
-            f"sac.hidden must be positive layer widths, got {list(sac.hidden)}")
-    require(sac.batch_size > 0, f"sac.batch_size must be > 0, got {sac.batch_size}")
-    require(sac.learning_rate > 0, f"sac.learning_rate must be > 0, got {sac.learning_rate}")
-    require(0 <= sac.gamma < 1, f"sac.gamma must be in [0, 1), got {sac.gamma}")
-    require(0 < sac.tau <= 1, f"sac.tau must be in (0, 1], got {sac.tau}")
+    agents = [f.name for f in dataclasses.fields(config)
+              if isinstance(getattr(config, f.name), AgentConfig)]
+    require(config.agent in agents,
+            f"agent must be one of {', '.join(agents)}, got {config.agent!r}")
+    for name in agents:
+        _validate_agent(name, getattr(config, name), replay.capacity, require)
     require(sac.init_temperature > 0,
             f"sac.init_temperature must be > 0, got {sac.init_temperature}")
-    require(sac.warmup_steps >= 0, f"sac.warmup_steps must be >= 0, got {sac.warmup_steps}")
-    require(sac.warmup_action_repeat > 0,
-            f"sac.warmup_action_repeat must be > 0, got {sac.warmup_action_repeat}")
-    require(sac.train_every > 0, f"sac.train_every must be > 0, got {sac.train_every}")
-    require(sac.gradient_steps > 0, f"sac.gradient_steps must be > 0, got {sac.gradient_steps}")
     require(sac.exploration in ("gaussian", "gsde"),
             f"sac.exploration must be gaussian or gsde, got {sac.exploration!r}")
     require(sac.gsde_resample_every is None or sac.gsde_resample_every >= 1,
@@ -515,15 +576,16 @@ def validate(config: TrainConfig) -> TrainConfig:
             f"got {sac.gsde_resample_every}")
     require(sac.gsde_clip_mean >= 0, f"sac.gsde_clip_mean must be >= 0 (0: no clip), "
             f"got {sac.gsde_clip_mean}")
+    td3 = config.td3
+    for name in ("action_noise", "target_noise", "target_noise_clip"):
+        require(getattr(td3, name) >= 0, f"td3.{name} must be >= 0, got {getattr(td3, name)}")
+    require(td3.policy_delay >= 1, f"td3.policy_delay must be >= 1, got {td3.policy_delay}")
     require(config.eval_policy in ("deterministic", "exploring"),
             f"eval_policy must be deterministic or exploring, got {config.eval_policy!r}")
     require(0 <= replay.her_ratio <= 1,
             f"replay.her_ratio must be in [0, 1], got {replay.her_ratio}")
     require(replay.capacity >= config.num_envs,
             f"replay.capacity ({replay.capacity}) is below num_envs ({config.num_envs})")
-    require(sac.batch_size <= replay.capacity,
-            f"sac.batch_size ({sac.batch_size}) is larger than replay.capacity "
-            f"({replay.capacity})")
     require(pcl.strategy in ("uniform", "weighted", "multiweighted"),
             f"pcl.strategy must be uniform, weighted or multiweighted, got {pcl.strategy!r}")
     require(pcl.candidates in ("uniform", "mdn"),

@@ -15,18 +15,55 @@ episode that ended; then a proposal for each of those envs, in two parts:
 `propose` is the two in a row. A curriculum that learns a model of the agent trains it
 in `learn(state, key, replay, hp)`, which the trainer calls every `learn_every` env
 steps (None: never). All are pure and jit-able; `state` is any pytree.
+
+To add a curriculum: one file whose class subclasses `Curriculum` under
+`@register("name")`, and one line in `CURRICULUM_MODULES`.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from typing import Any
 
 import jax
 
 from envs.base import GoalEnv
+from pcljax.config import ConfigError, TrainConfig
 
 Policy = Callable[[jax.Array, jax.Array], jax.Array]
+
+#: modules whose curricula register themselves when imported (beside this one's)
+CURRICULUM_MODULES = ("pcljax.pcl",)
+
+CURRICULA: dict[str, type[Curriculum]] = {}
+
+
+def register(name: str) -> Callable[[type[Curriculum]], type[Curriculum]]:
+    """Class decorator: make a `Curriculum` available as `TrainConfig.curriculum = name`."""
+
+    def add(cls: type[Curriculum]) -> type[Curriculum]:
+        if name in CURRICULA:
+            raise ValueError(f"curriculum {name!r} is already registered")
+        CURRICULA[name] = cls
+        return cls
+
+    return add
+
+
+def registered() -> list[str]:
+    """Names of the registered curricula."""
+    for module in CURRICULUM_MODULES:
+        importlib.import_module(module)
+    return sorted(CURRICULA)
+
+
+def make_curriculum(config: TrainConfig, env: GoalEnv) -> Curriculum:
+    """The curriculum `config.curriculum` names, for `env`."""
+    if config.curriculum not in registered():
+        raise ConfigError(f"unknown curriculum {config.curriculum!r}; choose one of "
+                          f"{', '.join(registered())}")
+    return CURRICULA[config.curriculum].from_config(env, config)
 
 
 class Curriculum:
@@ -37,6 +74,11 @@ class Curriculum:
 
     def __init__(self, env: GoalEnv):
         self.env = env
+
+    @classmethod
+    def from_config(cls, env: GoalEnv, config: TrainConfig) -> Curriculum:
+        """The curriculum of `config` (its own section, if it has one) for `env`."""
+        return cls(env)
 
     def init(self, key: jax.Array, hp: dict) -> Any:
         return ()
@@ -68,6 +110,7 @@ class Curriculum:
         return {}
 
 
+@register("uniform")
 class UniformCurriculum(Curriculum):
     """The paper's baseline: every goal from the env's uniform goal distribution."""
 

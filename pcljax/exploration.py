@@ -33,22 +33,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from pcljax.networks import MLP
+
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 #: added to the gSDE variance (SB3's `StateDependentNoiseDistribution.epsilon`) and
 #: inside the log of its squash correction (SB3's `TanhBijector.epsilon`)
 GSDE_EPSILON = 1e-6
-
-
-class MLP(nn.Module):
-    """Dense -> ReLU blocks."""
-
-    hidden: Sequence[int]
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return x
 
 
 class GaussianActor(nn.Module):

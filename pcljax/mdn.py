@@ -123,8 +123,9 @@ class MDNState(NamedTuple):
 
 
 class MDNModel:
-    """The MDN with its loss and update; numeric hyperparameters come in `hp`
-    (`learning_rate`, `lambda1`, `lambda2`, `lambda3`)."""
+    """The MDN with its loss and update; numeric hyperparameters come traced: the
+    learning rate at `init` (it lives in the optimiser state), `lambda1`, `lambda2`,
+    `lambda3` in `hp`."""
 
     def __init__(self, obs_size: int, action_size: int, goal_size: int,
                  hidden: Sequence[int] = (256, 256, 256), num_mixtures: int = 8,
@@ -132,16 +133,22 @@ class MDNModel:
                  optimizer: str = "adam", max_grad_norm: float = 10.0, kl_samples: int = 16):
         self.obs_size, self.action_size, self.goal_size = obs_size, action_size, goal_size
         self.net = MDN(tuple(hidden), num_mixtures, goal_size, activation, dropout, min_scale)
-        direction = optax.scale_by_adam() if optimizer == "adam" else optax.identity()
-        self.optimizer = optax.chain(optax.clip_by_global_norm(max_grad_norm), direction)
+
+        def transform(learning_rate: jax.Array) -> optax.GradientTransformation:
+            direction = optax.scale_by_adam() if optimizer == "adam" else optax.identity()
+            return optax.chain(optax.clip_by_global_norm(max_grad_norm), direction,
+                               optax.scale_by_learning_rate(learning_rate))
+
+        #: the optimiser at a learning rate that its state holds (set traced at `init`)
+        self.optimizer = optax.inject_hyperparams(transform)
         self.kl_samples = kl_samples
 
-    def init(self, key: jax.Array) -> MDNState:
+    def init(self, key: jax.Array, learning_rate: jax.Array) -> MDNState:
         variables = self.net.init(key, jnp.zeros((1, self.obs_size)),
                                   jnp.zeros((1, self.action_size)))
         params = variables["params"]
-        return MDNState(params, variables["batch_stats"], self.optimizer.init(params),
-                        jnp.zeros((), jnp.int32))
+        opt_state = self.optimizer(learning_rate=learning_rate).init(params)
+        return MDNState(params, variables["batch_stats"], opt_state, jnp.zeros((), jnp.int32))
 
     def mixture(self, state: MDNState, obs: jax.Array, action: jax.Array) -> Mixture:
         """Inference mode: running BatchNorm statistics, no dropout."""
@@ -177,9 +184,11 @@ class MDNModel:
 
     def update(self, state: MDNState, batch: dict, key: jax.Array,
                hp: dict) -> tuple[MDNState, dict]:
-        """One optimiser step on (obs, action) -> goal; SGD or Adam direction, lr from hp."""
+        """One optimiser step on (obs, action) -> goal; SGD or Adam direction at the
+        learning rate its state holds."""
         grads, (batch_stats, metrics) = jax.grad(self.loss, has_aux=True)(
             state.params, state.batch_stats, batch, key, hp)
-        direction, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
-        params = jax.tree.map(lambda p, u: p - hp["learning_rate"] * u, state.params, direction)
+        step = self.optimizer(learning_rate=state.opt_state.hyperparams["learning_rate"])
+        updates, opt_state = step.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
         return MDNState(params, batch_stats, opt_state, state.updates + 1), metrics

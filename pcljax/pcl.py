@@ -29,8 +29,8 @@ import jax.numpy as jnp
 from envs.base import GoalEnv
 from pcljax import mdn as mdn_lib
 from pcljax import replay as rb
-from pcljax.config import PCLConfig
-from pcljax.curriculum import Curriculum, Policy
+from pcljax.config import PCLConfig, TrainConfig
+from pcljax.curriculum import Curriculum, Policy, register
 
 #: the minimum gap kept between Q_lower and Q_upper
 QUANTILE_GAP = 0.01
@@ -111,6 +111,7 @@ def adapt_quantiles(q_lower: jax.Array, q_upper: jax.Array, outcomes: jax.Array,
 
 
 # ----------------------------------------------------------------- the curriculum
+@register("pcl")
 class PCLCurriculum(Curriculum):
     def __init__(self, env: GoalEnv, config: PCLConfig):
         super().__init__(env)
@@ -124,8 +125,12 @@ class PCLCurriculum(Curriculum):
         self.half_width = (env.success_tolerance if config.box_half_width is None
                            else config.box_half_width)
 
+    @classmethod
+    def from_config(cls, env: GoalEnv, config: TrainConfig) -> PCLCurriculum:
+        return cls(env, config.pcl)
+
     def init(self, key, hp):
-        mdn_state = self.model.init(key)
+        mdn_state = self.model.init(key, hp["mdn"]["learning_rate"])
         c = self.config
         return PCLState(
             mdn=mdn_state,

@@ -155,3 +155,38 @@ def previous_index(state: ReplayState, index: Sample, lag: int) -> tuple[Sample,
         & (state.step_in_episode[slot, index.env] == step - lag)
     )
     return earlier, valid
+
+
+def her_batch(state: ReplayState, env, key: jax.Array, batch_size: int,
+              her_ratio: jax.Array, relabel: bool = True) -> dict:
+    """A goal-conditioned agent minibatch: x = obs ++ goal, action, reward, next_x,
+    terminal. With `relabel` (HER "future"), a `her_ratio` share of it gets a future
+    achieved goal of the same episode and the reward/terminal that `env`'s success rule
+    (its hold included) gives for that goal."""
+    index_key, future_key, relabel_key = jax.random.split(key, 3)
+    index = sample_indices(state, index_key, batch_size)
+    batch = gather(state, index)
+    goal, reward, terminal = batch["goal"], batch["reward"], batch["terminal"]
+    if relabel:
+        future = future_index(state, index, future_key)
+        future_goal = env.achieved_goal(state.next_obs[future.slot, future.env])
+        # lag 0 of the hold: the sampled transition itself (always stored)
+        within = env.goal_reached(env.achieved_goal(batch["next_obs"]), future_goal)
+        reached = within
+        for lag in range(1, env.success_hold):
+            earlier, valid = previous_index(state, index, lag)
+            achieved = env.achieved_goal(state.next_obs[earlier.slot, earlier.env])
+            reached = reached & valid & env.goal_reached(achieved, future_goal)
+        chosen = jax.random.uniform(relabel_key, reward.shape) < her_ratio
+        goal = jnp.where(chosen[:, None], future_goal, goal)
+        relabelled_reward = env.reward(batch["obs"], batch["next_obs"], future_goal, within,
+                                       reached.astype(jnp.float32))
+        reward = jnp.where(chosen, relabelled_reward, reward)
+        terminal = jnp.where(chosen, reached.astype(jnp.float32), terminal)
+    return {
+        "x": jnp.concatenate([batch["obs"], goal], axis=-1),
+        "action": batch["action"],
+        "reward": reward,
+        "next_x": jnp.concatenate([batch["next_obs"], goal], axis=-1),
+        "terminal": terminal,
+    }

@@ -24,68 +24,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from pcljax import io
 from pcljax import replay as rb
 from pcljax.config import TrainConfig
-from pcljax.trainer import (
-    Trainer,
-    make_train,
-    run_keys,
-    run_table,
-    shard_runs,
-    stack_hyperparameters,
-)
+from pcljax.loop import ChunkResult, Program, drive
+from pcljax.runs import run_keys, run_table, shard_runs, stack_hyperparameters
+from pcljax.summary import divergence, metrics_record
+from pcljax.trainer import Trainer, make_train
 
 
 class DivergedError(RuntimeError):
     """A loss or a network became non-finite; the last good state was checkpointed."""
-
-
-def chosen_goals(summary: dict) -> list[list]:
-    """Per run, the goals chosen at episode starts during the chunk."""
-    goals = np.asarray(summary["chosen_goals"])  # [I, K, E, G]
-    mask = np.asarray(summary["chosen_mask"])  # [I, K, E]
-    return [goals[:, k][mask[:, k]].round(5).tolist() for k in range(goals.shape[1])]
-
-
-def goal_outcomes(summary: dict) -> list[list] | None:
-    """Per run, [score, quantile, success] of every episode that ended in the chunk whose
-    goal the curriculum's model chose (PCL after its warm-up; None for a curriculum
-    without scores): the data of the difficulty-signal report."""
-    ended = summary["ended_goal"]
-    if "chosen_score" not in ended:
-        return None
-    score = np.asarray(ended["chosen_score"])  # [I, K, E]
-    quantile = np.asarray(ended["chosen_quantile"])
-    success = np.asarray(summary["ended_success"])
-    valid = np.asarray(summary["chosen_mask"]) & np.isfinite(score)
-    return [np.stack([score[:, k][valid[:, k]].astype(float).round(7),
-                      quantile[:, k][valid[:, k]].astype(float).round(4),
-                      success[:, k][valid[:, k]].astype(float)], axis=1).tolist()
-            for k in range(score.shape[1])]
-
-
-def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict:
-    """The JSON record of one chunk's summaries (NaN as null, one value per run)."""
-    record = {"step": step, "env_steps_per_s": steps / seconds, "chunk_seconds": seconds}
-    for name, value in summary.items():
-        if name in ("chosen_goals", "chosen_mask", "first_nonfinite", "ended_goal",
-                    "ended_success"):
-            continue
-        record[name] = io.to_jsonable(value)
-    record["chosen_goals"] = chosen_goals(summary)
-    outcomes = goal_outcomes(summary)
-    if outcomes is not None:
-        record["goal_outcomes"] = outcomes
-    return record
-
-
-def divergence(summary: dict) -> str | None:
-    """What became non-finite first in a chunk ("sac critic_loss at env step 1200 of
-    run 0"), or None."""
-    first = None
-    for name, steps in summary["first_nonfinite"].items():
-        for run, step in enumerate(np.atleast_1d(steps)):
-            if step > 0 and (first is None or step < first[0]):
-                first = (int(step), name, run)
-    return None if first is None else f"{first[1]} at env step {first[0]} of run {first[2]}"
 
 
 @contextlib.contextmanager
@@ -206,14 +152,70 @@ def _drive(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | 
                              tensorboard, stop)
 
 
+class FolderLog:
+    """The callbacks of a run folder's loop (`loop.drive`), in order: refuse a diverged
+    chunk (checkpointing the state before it), log its record (metrics file,
+    TensorBoard, progress bar, console) and checkpoint when one is due."""
+
+    def __init__(self, config: TrainConfig, out: Path, records: list[dict], stale: int,
+                 saved_step: int | None, board: TensorBoard | None, bar: Progress, task,
+                 stop: threading.Event):
+        self.config, self.out, self.records, self.stop = config, out, records, stop
+        self.stale, self.saved_step = stale, saved_step
+        self.resume_step = saved_step
+        self.board, self.bar, self.task = board, bar, task
+        self.train_seconds = 0.0
+
+    def callbacks(self) -> list:
+        return [self.refuse_divergence, self.log, self.checkpoint]
+
+    def refuse_divergence(self, chunk: ChunkResult) -> None:
+        diverged = divergence(chunk.summary)
+        if diverged is None:
+            return
+        step = chunk.step - chunk.iterations * self.config.num_envs
+        if self.saved_step != step:
+            io.save_checkpoint(self.out, chunk.before, step)
+        raise DivergedError(f"non-finite {diverged}; stopped. The last good state (env step "
+                            f"{step}) is checkpointed in {self.out}")
+
+    def log(self, chunk: ChunkResult) -> None:
+        config = self.config
+        self.train_seconds += chunk.seconds
+        record = metrics_record(chunk.summary, chunk.step, chunk.seconds,
+                                chunk.iterations * config.num_envs * chunk.runs)
+        self.records.append(record)
+        if self.stale:  # a resumed run replaces the records past its checkpoint now
+            io.keep_metrics_until(self.out, self.resume_step)
+            self.stale = 0
+        io.append_metrics(self.out, record)
+        if self.board is not None:
+            self.board.log(record)
+        coverage = " ".join(f"{c:.2f}" for c in record["coverage"])
+        self.bar.update(self.task, completed=min(chunk.step, config.steps),
+                        rate=f"{record['env_steps_per_s']:.0f}", coverage=coverage)
+        self.bar.console.print(
+            f"step {chunk.step:>8}  coverage [{coverage}]  train success "
+            f"{np.mean(record['train_success_rate']):.2f}  "
+            f"{record['env_steps_per_s']:.0f} env steps/s")
+
+    def checkpoint(self, chunk: ChunkResult) -> None:
+        every = self.config.checkpoint_every
+        if (chunk.step // every > (self.saved_step or 0) // every or self.stop.is_set()
+                or chunk.step >= self.config.steps):
+            io.save_checkpoint(self.out, chunk.state, chunk.step)
+            self.saved_step = chunk.step
+
+
 def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | None,
                   console: Console, progress: bool, tensorboard: bool | None,
                   stop: threading.Event) -> list[dict]:
     runs = config.runs
     hp = shard_runs(stack_hyperparameters(config), runs)
+    program = Program(trainer)  # no donation: the state before a chunk is the last good one
     start = time.perf_counter()
     if resume_step is None:
-        state = jax.jit(trainer.init)(shard_runs(run_keys(config), runs), hp)
+        state = program.init(shard_runs(run_keys(config), runs), hp)
         sizes, step, records, stale = trainer.chunk_sizes(), 0, [], 0
     else:
         state, step = restore(trainer, out, resume_step)
@@ -224,9 +226,7 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer, resume_step:
         stale = len(logged) - len(records)
         console.print(f"resuming {out} at env step {step} of {config.steps}"
                       + (f" ({stale} later record(s) are recomputed)" if stale else ""))
-    # no donation: the state before a chunk is the last good one if the chunk diverges
-    compiled = {n: jax.jit(trainer.chunk, static_argnums=2).lower(state, hp, n).compile()
-                for n in sorted(set(sizes))}
+    program.compile_all(state, hp, sizes)
     compile_seconds = time.perf_counter() - start
     replay_mb = rb.nbytes(state.runs.replay) / 2**20
     console.print(
@@ -236,52 +236,18 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer, resume_step:
     if tensorboard is None:
         tensorboard = tensorboard_available()
     board = TensorBoard(out, step) if tensorboard else None
-    saved_step = resume_step
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[rate]} steps/s  coverage {task.fields[coverage]}"),
                TimeRemainingColumn()]
-    train_seconds, start_step = 0.0, step
+    start_step = step
     try:
         with Progress(*columns, console=console, disable=not progress) as bar:
             task = bar.add_task("train", total=config.steps, completed=step, rate="-",
                                 coverage="-")
-            for n in sizes:
-                if stop.is_set():  # requested during the compile or the last chunk
-                    break
-                t0 = time.perf_counter()
-                new_state, summary = compiled[n](state, hp)
-                summary = jax.device_get(summary)
-                seconds = time.perf_counter() - t0
-                diverged = divergence(summary)
-                if diverged is not None:
-                    if saved_step != step:
-                        io.save_checkpoint(out, state, step)
-                    raise DivergedError(
-                        f"non-finite {diverged}; stopped. The last good state (env step "
-                        f"{step}) is checkpointed in {out}")
-                state, step = new_state, step + n * config.num_envs
-                train_seconds += seconds
-                record = metrics_record(summary, step, seconds, n * config.num_envs * runs)
-                records.append(record)
-                if stale:  # a resumed run replaces the records past its checkpoint now
-                    io.keep_metrics_until(out, resume_step)
-                    stale = 0
-                io.append_metrics(out, record)
-                if board is not None:
-                    board.log(record)
-                coverage = " ".join(f"{c:.2f}" for c in record["coverage"])
-                bar.update(task, completed=min(step, config.steps),
-                           rate=f"{record['env_steps_per_s']:.0f}", coverage=coverage)
-                bar.console.print(
-                    f"step {step:>8}  coverage [{coverage}]  train success "
-                    f"{np.mean(record['train_success_rate']):.2f}  "
-                    f"{record['env_steps_per_s']:.0f} env steps/s")
-                every = config.checkpoint_every
-                if step // every > (saved_step or 0) // every or stop.is_set() \
-                        or step >= config.steps:
-                    io.save_checkpoint(out, state, step)
-                    saved_step = step
-        if saved_step != step:  # stopped before the first chunk of a new run
+            folder = FolderLog(config, out, records, stale, resume_step, board, bar, task,
+                               stop)
+            state, _, step = drive(program, state, hp, sizes, step, folder.callbacks(), stop)
+        if folder.saved_step != step:  # stopped before the first chunk of a new run
             io.save_checkpoint(out, state, step)
     finally:
         if board is not None:
@@ -292,6 +258,7 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer, resume_step:
         plots.plot_coverage([out], out)
         plots.plot_goals(out, out / "goals")
     total = (step - start_step) * runs
+    train_seconds = folder.train_seconds
     rate = f"{total / train_seconds:.0f}" if train_seconds else "-"
     if step < config.steps:
         console.print(f"stopped at env step {step} of {config.steps}; continue with: "
@@ -344,7 +311,7 @@ def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
         return rollout(env, trainer.evaluation_policy, policy, jnp.asarray(targets), key,
                        record)
 
-    policy = (state.runs.sac.actor_params,
+    policy = (state.runs.agent.actor_params,
               trainer.frozen_exploration(state.runs.exploration, len(targets)))
     result = jax.device_get(jax.jit(jax.vmap(one))(policy, keys))
     success, paths = result if record else (result, None)

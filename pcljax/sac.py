@@ -6,48 +6,41 @@ networks evaluated as one vmapped ensemble, Polyak-averaged targets.
 Temperature: learned towards target entropy -|A| by default, or fixed.
 
 Numeric hyperparameters (learning rate, gamma, tau) arrive as traced values in `hp`, so
-a batch of runs that differ in them is one compiled program. The optimiser is optax's
-Adam moment estimator; the (traced) learning rate scales its output here.
+a batch of runs that differ in them is one compiled program; the learning rate enters
+the Adam states at `init` (`optax.inject_hyperparams`) and is read from there.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
 
-from pcljax.exploration import MLP, make_policy
+from envs.base import GoalEnv
+from pcljax.agent import Agent, register
+from pcljax.config import SACConfig
+from pcljax.exploration import make_policy
+from pcljax.networks import TwinCritic
+
+#: Adam whose learning rate is a value of its state, set (traced) when it is made. Its
+#: other constants stay Python numbers: injected as arrays, b1 and b2 changed the bias
+#: correction's rounding
+ADAM = optax.inject_hyperparams(optax.adam, static_args=("b1", "b2", "eps", "eps_root"))
 
 
-class QNetwork(nn.Module):
-    hidden: Sequence[int]
-
-    @nn.compact
-    def __call__(self, x: jax.Array, action: jax.Array) -> jax.Array:
-        x = MLP(self.hidden)(jnp.concatenate([x, action], axis=-1))
-        return nn.Dense(1)(x)[..., 0]
+def adam_init(params: Any, learning_rate: jax.Array) -> optax.OptState:
+    """An Adam state for `params` with its learning rate."""
+    return ADAM(learning_rate=learning_rate).init(params)
 
 
-class TwinCritic(nn.Module):
-    """Two independent Q networks as one ensemble: output shape [2, batch]."""
-
-    hidden: Sequence[int]
-
-    @nn.compact
-    def __call__(self, x: jax.Array, action: jax.Array) -> jax.Array:
-        ensemble = nn.vmap(
-            QNetwork,
-            variable_axes={"params": 0},
-            split_rngs={"params": True},
-            in_axes=None,
-            out_axes=0,
-            axis_size=2,
-        )
-        return ensemble(self.hidden)(x, action)
+def adam_step(grads: Any, opt_state: optax.OptState, params: Any) -> tuple[Any, optax.OptState]:
+    """One Adam step at the learning rate the state holds."""
+    step = ADAM(learning_rate=opt_state.hyperparams["learning_rate"])
+    updates, opt_state = step.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
 
 
 class SACState(NamedTuple):
@@ -61,12 +54,14 @@ class SACState(NamedTuple):
     updates: jax.Array
 
 
-class SAC:
+@register("sac")
+class SAC(Agent):
     """Networks, losses and the fused update of goal-conditioned SAC.
 
     Static configuration (layer sizes, the exploration kind and its gSDE settings,
     whether the temperature learns) is fixed at construction; numeric hyperparameters
-    come in `hp` at call time: `learning_rate`, `gamma`, `tau`, `init_temperature`.
+    come in `hp` at call time: `learning_rate` (at `init`), `gamma`, `tau`,
+    `init_temperature`.
     """
 
     def __init__(
@@ -89,7 +84,16 @@ class SAC:
         self.critic = TwinCritic(tuple(hidden))
         self.learn_temperature = learn_temperature
         self.target_entropy = -float(action_size) if target_entropy is None else target_entropy
-        self.optimizer = optax.scale_by_adam()
+
+    @classmethod
+    def from_config(cls, config: SACConfig, env: GoalEnv, obs_size: int) -> SAC:
+        target_entropy = (env.suggested_target_entropy() if config.target_entropy is None
+                          else config.target_entropy)
+        agent = cls(obs_size, env.goal_size, env.action_size, config.hidden,
+                    config.learn_temperature, target_entropy, config.exploration,
+                    config.gsde_log_std_init, config.gsde_clip_mean)
+        agent.redraw_every = config.gsde_resample_every
+        return agent
 
     # ------------------------------------------------------------------ init / act
     def init(self, key: jax.Array, hp: dict) -> SACState:
@@ -99,14 +103,15 @@ class SAC:
         actor_params = self.actor.init(actor_key, x)
         critic_params = self.critic.init(critic_key, x, a)
         log_alpha = jnp.log(jnp.asarray(hp["init_temperature"], jnp.float32))
+        lr = hp["learning_rate"]
         return SACState(
             actor_params=actor_params,
             critic_params=critic_params,
             target_critic_params=critic_params,
             log_alpha=log_alpha,
-            actor_opt=self.optimizer.init(actor_params),
-            critic_opt=self.optimizer.init(critic_params),
-            alpha_opt=self.optimizer.init(log_alpha),
+            actor_opt=adam_init(actor_params, lr),
+            critic_opt=adam_init(critic_params, lr),
+            alpha_opt=adam_init(log_alpha, lr),
             updates=jnp.zeros((), jnp.int32),
         )
 
@@ -120,6 +125,17 @@ class SAC:
     def deterministic_action(self, actor_params: dict, x: jax.Array) -> jax.Array:
         """tanh(mean): the action used for evaluation and goal scoring."""
         return self.policy.mode(actor_params, x)
+
+    def init_exploration(self, key: jax.Array, actor_params: dict, num_envs: int,
+                         hp: dict) -> Any:
+        return self.policy.init_exploration(key, actor_params, num_envs)
+
+    def explore(self, actor_params: dict, x: jax.Array, exploration: Any,
+                key: jax.Array) -> jax.Array:
+        return self.policy.explore(actor_params, x, exploration, key)
+
+    def redraw(self, exploration: Any, actor_params: dict, key: jax.Array) -> Any:
+        return self.policy.redraw(exploration, actor_params, key)
 
     # ---------------------------------------------------------------------- losses
     def critic_loss(
@@ -154,11 +170,6 @@ class SAC:
         return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + self.target_entropy))
 
     # ---------------------------------------------------------------------- update
-    def _apply(self, grads, opt_state, params, learning_rate):
-        updates, opt_state = self.optimizer.update(grads, opt_state, params)
-        params = jax.tree.map(lambda p, u: p - learning_rate * u, params, updates)
-        return params, opt_state
-
     def update(
         self, state: SACState, batch: dict, key: jax.Array, hp: dict
     ) -> tuple[SACState, dict]:
@@ -168,21 +179,19 @@ class SAC:
         bootstrap; a time-limit truncation bootstraps).
         """
         critic_noise, actor_noise = self.policy.update_noise(key)
-        lr = hp["learning_rate"]
         (_, critic_info), critic_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(
             state.critic_params, state, batch, critic_noise, hp
         )
-        critic_params, critic_opt = self._apply(
-            critic_grads, state.critic_opt, state.critic_params, lr
-        )
+        critic_params, critic_opt = adam_step(critic_grads, state.critic_opt,
+                                              state.critic_params)
         (actor_loss, log_prob), actor_grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
             state.actor_params, critic_params, state.log_alpha, batch["x"], actor_noise
         )
-        actor_params, actor_opt = self._apply(actor_grads, state.actor_opt, state.actor_params, lr)
+        actor_params, actor_opt = adam_step(actor_grads, state.actor_opt, state.actor_params)
         log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
         if self.learn_temperature:
             alpha_grad = jax.grad(self.temperature_loss)(state.log_alpha, log_prob)
-            log_alpha, alpha_opt = self._apply(alpha_grad, state.alpha_opt, state.log_alpha, lr)
+            log_alpha, alpha_opt = adam_step(alpha_grad, state.alpha_opt, state.log_alpha)
         target = optax.incremental_update(critic_params, state.target_critic_params, hp["tau"])
         new_state = SACState(
             actor_params=actor_params,

@@ -22,8 +22,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from pcljax.config import (
@@ -32,11 +30,14 @@ from pcljax.config import (
     TrainConfig,
     apply_overrides,
     from_dict,
-    hyperparameters,
+    inactive_reason,
     to_dict,
     validate,
 )
-from pcljax.trainer import Trainer, make_train, run_keys, shard_runs
+from pcljax.loop import ChunkResult, Program, drive
+from pcljax.runs import shard_runs, trial_batch
+from pcljax.summary import divergence
+from pcljax.trainer import make_train
 
 #: seconds between a running trial's heartbeats, and the age at which a running trial
 #: counts as abandoned (its process died) and is retried
@@ -57,10 +58,9 @@ class Param:
     layers: tuple[int, ...] = ()
 
     def acts_in(self, config: TrainConfig) -> bool:
-        """Whether the value changes anything under `config`'s static choices."""
-        if self.name.startswith("pcl.beta"):
-            return config.curriculum == "pcl" and config.pcl.strategy == "multiweighted"
-        return not self.name.startswith("pcl.") or config.curriculum == "pcl"
+        """Whether the value changes anything under `config`'s static choices (the
+        conditions its config field declares)."""
+        return inactive_reason(config, self.name) is None
 
     @property
     def traced(self) -> bool:
@@ -258,35 +258,6 @@ class AskedTrials:
 
 
 # ---------------------------------------------------------------------- training
-@dataclass
-class Program:
-    """A compiled training program, shared by every batch of one shape."""
-
-    trainer: Trainer
-    init: Callable
-    chunk: Callable
-
-    @classmethod
-    def build(cls, config: TrainConfig) -> Program:
-        trainer = make_train(config)
-        return cls(trainer, jax.jit(trainer.init), jax.jit(trainer.chunk, static_argnums=2))
-
-
-def take_runs(tree, runs: int, keep: np.ndarray):
-    """The runs `keep` of a pytree whose leaves lead with the run axis."""
-    return jax.tree.map(lambda x: x[keep] if getattr(x, "ndim", 0) and x.shape[0] == runs
-                        else x, tree)
-
-
-def batch_inputs(configs: list[TrainConfig]) -> tuple[jax.Array, dict]:
-    """(PRNG keys, traced hyperparameters) of a batch of trials that share one program:
-    `seeds` runs per trial, trial-major, every trial on the same seeds (as `vary`)."""
-    seeds = configs[0].seeds
-    hp = jax.tree.map(lambda *v: jnp.repeat(jnp.stack(v), seeds),
-                      *[hyperparameters(c) for c in configs])
-    return jnp.tile(run_keys(configs[0]), len(configs)), hp
-
-
 def train_group(asked: AskedTrials, program: Program, trials: list,
                 configs: list[TrainConfig], log: Callable[[str], None],
                 stop: threading.Event) -> None:
@@ -297,27 +268,21 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
     early are left untold."""
     from optuna.trial import TrialState
 
-    from pcljax.runner import divergence
-
     config = configs[0]
     seeds = config.seeds
-    keys, hp = batch_inputs(configs)
+    keys, hp = trial_batch(configs)
     runs = len(configs) * seeds
     state = program.init(shard_runs(keys, runs), shard_runs(hp, runs))
     alive = list(range(len(trials)))  # trial indices still in the batch, in run order
     curves: dict[int, list] = {i: [] for i in alive}
-    step = 0
 
     def end(i: int, **outcome) -> None:
         trials[i].set_user_attr("coverage", curves[i])
         asked.tell(trials[i], **outcome)
 
-    for n in program.trainer.chunk_sizes():
-        if stop.is_set():
-            return
-        state, summary = program.chunk(state, hp, n)
-        summary = jax.device_get(summary)
-        step += n * config.num_envs
+    def judge(chunk: ChunkResult) -> np.ndarray | None:
+        """Report each trial's coverage; the runs of the trials that stay (pruner)."""
+        step, summary = chunk.step, chunk.summary
         coverage = np.asarray(summary["coverage"]).reshape(len(alive), seeds)
         leaving = []
         for row, i in enumerate(alive):
@@ -339,15 +304,16 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
                 log(f"trial {trials[i].number}: pruned at env step {step} "
                     f"(coverage {value:.3f})")
                 leaving.append(row)
-        if leaving:
-            keep_rows = [r for r in range(len(alive)) if r not in leaving]
-            if not keep_rows:
-                return
-            keep = np.concatenate([np.arange(r * seeds, (r + 1) * seeds) for r in keep_rows])
-            alive = [alive[r] for r in keep_rows]
-            state = shard_runs(take_runs(state, runs, keep), len(keep))
-            hp = shard_runs(take_runs(hp, runs, keep), len(keep))
-            runs = len(keep)
+        if not leaving:
+            return None
+        keep_rows = [r for r in range(len(alive)) if r not in leaving]
+        alive[:] = [alive[r] for r in keep_rows]
+        return np.array([r * seeds + s for r in keep_rows for s in range(seeds)], int)
+
+    sizes = program.trainer.chunk_sizes()
+    _, _, step = drive(program, state, hp, sizes, 0, [judge], stop)
+    if step < sum(sizes) * config.num_envs:  # stopped early
+        return
     for i in alive:
         end(i, values=curves[i][-1][1])
         log(f"trial {trials[i].number}: coverage {curves[i][-1][1]:.3f}")
@@ -390,7 +356,7 @@ def sweep(base: TrainConfig, study, trials: int, batch: int = 4, space: str = "p
                     config = trial_config(base, {p.name: p.suggest(trial) for p in params})
                     key = shape_key(config)
                     if key not in programs:
-                        programs[key] = Program.build(config)
+                        programs[key] = Program(make_train(config))
                 except ConfigError as error:
                     trial.set_user_attr("invalid", str(error))
                     asked.tell(trial, state=TrialState.FAIL)

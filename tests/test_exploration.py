@@ -169,7 +169,7 @@ def test_trainer_redraws_the_exploration_matrix_on_schedule(tiny_overrides, ever
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
     state = trainer.init(run_keys(config), hp)
-    iteration = jax.jit(lambda s: trainer._iteration(s, hp)[0])
+    iteration = jax.jit(lambda s: trainer.iteration(s, hp)[0])
     changed = []
     for i in range(1, 17):
         new = iteration(state)

@@ -120,7 +120,7 @@ def test_mdn_fits_a_bimodal_conditional():
         return model.update(state, data(data_key), update_key, hp)
 
     state, _ = jax.jit(lambda s, k: jax.lax.scan(step, s, jax.random.split(k, 3000)))(
-        model.init(jax.random.key(0)), jax.random.key(1))
+        model.init(jax.random.key(0), hp["learning_rate"]), jax.random.key(1))
     test = data(jax.random.key(99), 4096)
     nll = -float(jnp.mean(mdn.log_density(model.mixture(state, test["obs"], test["action"]),
                                           test["goal"])))
@@ -131,7 +131,7 @@ def test_mdn_fits_a_bimodal_conditional():
 def test_loss_terms_follow_their_definitions():
     model = mdn.MDNModel(obs_size=2, action_size=1, goal_size=1, hidden=(8,), num_mixtures=2,
                          dropout=0.0, kl_samples=4)
-    state = model.init(jax.random.key(0))
+    state = model.init(jax.random.key(0), 0.1)
     batch = {"obs": jnp.ones((8, 2)), "action": jnp.zeros((8, 1)),
              "goal": jnp.linspace(-1, 1, 8)[:, None]}
     hp = {"learning_rate": 0.1, "lambda1": 2.0, "lambda2": 0.5, "lambda3": 0.25}

@@ -11,13 +11,14 @@ SCRIPT = """
 import json, sys
 import jax
 from pcljax.config import resolve
-from pcljax.trainer import make_train, shard_runs, stack_hyperparameters
+from pcljax.runs import shard_runs, stack_hyperparameters
+from pcljax.trainer import make_train
 config = resolve(overrides=json.loads(sys.argv[1]), steps=800, seeds=2)
 trainer = make_train(config)
 keys = shard_runs(jax.vmap(jax.random.key)(jax.numpy.arange(2)), 2)
 hp = shard_runs(stack_hyperparameters(config), 2)
 state, metrics = jax.jit(trainer.train)(keys, hp)
-leaf = jax.tree.leaves(state.runs.sac.actor_params)[0]
+leaf = jax.tree.leaves(state.runs.agent.actor_params)[0]
 print(json.dumps({"devices": len(leaf.sharding.device_set),
                   "critic_loss": metrics["critic_loss"].tolist(),
                   "coverage": metrics["coverage"].tolist()}))
@@ -49,7 +50,7 @@ build = sweep.Program.build
 def recording(config):
     program = build(config)
     def chunk(state, hp, n):
-        devices.append(len(jax.tree.leaves(state.runs.sac)[0].sharding.device_set))
+        devices.append(len(jax.tree.leaves(state.runs.agent)[0].sharding.device_set))
         return program.chunk(state, hp, n)
     return sweep.Program(program.trainer, program.init, chunk)
 sweep.Program.build = recording

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pcljax import pcl, runner
+from pcljax import pcl
+from pcljax import summary as summaries
 from pcljax.config import resolve
 from pcljax.trainer import make_train, stack_hyperparameters
 
@@ -158,7 +159,7 @@ def test_each_ended_episode_reports_the_score_its_goal_was_chosen_with(tiny_over
             np.testing.assert_array_equal(ended[name][first, k, e], pending[name][k, e])
         checked += np.isfinite(pending["chosen_score"][k, e])
     assert checked > 0
-    outcomes = runner.goal_outcomes(summary)
+    outcomes = summaries.goal_outcomes(summary)
     assert len(outcomes) == 2 and sum(map(len, outcomes)) > 0
     for run_outcomes in outcomes:
         score, quantile, success = np.asarray(run_outcomes).T
@@ -188,13 +189,13 @@ def test_batched_boundary_matches_proposing_env_by_env(tiny_overrides):
     runs = runs._replace(curriculum=learned, env_state=runs.env_state.replace(
         done=done, info={**runs.env_state.info, "success": success}))
     keys = jax.random.split(jax.random.key(6), 2)
-    after, episode = jax.jit(trainer._episode_boundaries)(runs, keys, hp)
+    after, episode = jax.jit(trainer.episode_boundaries)(runs, keys, hp)
 
     for k in range(2):
         cur = jax.tree.map(lambda leaf, k=k: leaf[k], learned)
         run_hp = jax.tree.map(lambda leaf, k=k: leaf[k], hp)
         policy = trainer.policy(jax.tree.map(lambda leaf, k=k: leaf[k],
-                                             runs.sac.actor_params))
+                                             runs.agent.actor_params))
         ended = [e for e in range(4) if done[k, e]]
         for e in ended:
             cur = trainer.curriculum.update(cur, success[k, e] > 0, run_hp)

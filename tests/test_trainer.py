@@ -9,14 +9,8 @@ import pytest
 
 from pcljax import replay as rb
 from pcljax.config import ConfigError, resolve
-from pcljax.trainer import (
-    make_train,
-    run_keys,
-    run_seeds,
-    run_table,
-    schedule,
-    stack_hyperparameters,
-)
+from pcljax.runs import run_keys, run_seeds, run_table, stack_hyperparameters
+from pcljax.trainer import make_train, schedule
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +27,7 @@ def test_same_seed_reproduces_and_seeds_differ(trained):
     for name in ("critic_loss", "actor_loss", "train_return", "coverage", "temperature"):
         np.testing.assert_array_equal(metrics[name][:, 0], metrics[name][:, 2])
     assert not np.array_equal(metrics["critic_loss"][:, 0], metrics["critic_loss"][:, 1])
-    p = jax.tree.leaves(state.runs.sac.actor_params)[0]
+    p = jax.tree.leaves(state.runs.agent.actor_params)[0]
     np.testing.assert_array_equal(p[0], p[2])
     assert not np.array_equal(p[0], p[1])
 
@@ -99,11 +93,20 @@ def test_sequential_updates_match_vmapped(trained, tiny_config):
     assert sequential_trainer.updates_sequentially(3)
     assert not vmapped_trainer.updates_sequentially(3)
     hp = stack_hyperparameters(tiny_config)
-    # runs 0 and 2 hold the same state: a learning rate of their own tells them apart
-    hp["sac"]["learning_rate"] = jnp.array([1e-3, 1e-3, 4e-3])
+    # runs 0 and 2 hold the same state: a learning rate of their own (which lives in the
+    # optimiser states) tells them apart
+    rates = jnp.array([1e-3, 1e-3, 4e-3])
+
+    def at_rates(opt):
+        return opt._replace(hyperparams={**opt.hyperparams, "learning_rate": rates})
+
+    agent = state.runs.agent
+    runs = state.runs._replace(agent=agent._replace(
+        actor_opt=at_rates(agent.actor_opt), critic_opt=at_rates(agent.critic_opt),
+        alpha_opt=at_rates(agent.alpha_opt)))
     keys = jax.vmap(jax.random.key)(jnp.array([5, 6, 5]))
-    sequential = jax.jit(sequential_trainer._train_all_sac)(state.runs, keys, hp)
-    vmapped = jax.jit(vmapped_trainer._train_all_sac)(state.runs, keys, hp)
+    sequential = jax.jit(sequential_trainer.update_agents)(runs, keys, hp)
+    vmapped = jax.jit(vmapped_trainer.update_agents)(runs, keys, hp)
     for got, want in zip(jax.tree.leaves(sequential), jax.tree.leaves(vmapped), strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
     moved = jax.tree.leaves(vmapped[0].critic_params)[0]
@@ -123,7 +126,7 @@ def test_metrics_are_finite_and_counted(trained):
     assert int(state.env_steps) == 800
     assert int(state.runs.replay.size[0]) == 800
     # (800 - 200 warm-up) / 1 update per step
-    assert int(state.runs.sac.updates[0]) == 800 - 200 + 1
+    assert int(state.runs.agent.updates[0]) == 800 - 200 + 1
 
 
 def test_her_relabels_with_the_hold_rule(tiny_overrides):
@@ -137,7 +140,8 @@ def test_her_relabels_with_the_hold_rule(tiny_overrides):
     replay = jax.tree.map(lambda a: a[0], state.runs.replay)
     run_hp = jax.tree.map(lambda a: a[0], hp)
     key = jax.random.key(11)
-    batch = trainer._sac_batch(replay, key, run_hp)
+    batch = rb.her_batch(replay, trainer.env, key, config.sac.batch_size,
+                         run_hp["replay"]["her_ratio"])
     index_key, future_key, _ = jax.random.split(key, 3)
     index = rb.sample_indices(replay, index_key, config.sac.batch_size)
     future = rb.future_index(replay, index, future_key)
@@ -210,7 +214,7 @@ def test_rare_work_stays_under_real_branches(tiny_overrides):
     hp = stack_hyperparameters(config)
     state = jax.eval_shape(trainer.init, run_keys(config), hp)
     found = {37: [], 23: [], 29: []}
-    for context, shapes in matmuls(jax.make_jaxpr(trainer._iteration)(state, hp).jaxpr):
+    for context, shapes in matmuls(jax.make_jaxpr(trainer.iteration)(state, hp).jaxpr):
         for size, seen in found.items():
             if any(size in shape for shape in shapes):
                 seen.append(context)

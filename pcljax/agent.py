@@ -1,0 +1,152 @@
+"""The agent seam: what the trainer, evaluation, curricula and benchmarks need of an
+off-policy goal-conditioned agent, the registry of agents, and how a batch of runs
+applies its updates.
+
+An agent sees x = concat(obs, goal). Its state is a pytree with an `actor_params`
+field (what acting, evaluation and goal scoring read). Settings live in the config
+section named like the agent (`sac`, `td3`), an `AgentConfig`; that section's traced
+values arrive as `hp` at call time. To add an agent: one file whose class subclasses
+`Agent` under `@register("name")`, a config section of that name, and one line in
+`AGENT_MODULES`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from envs.base import GoalEnv
+from pcljax.config import AgentConfig, ConfigError, TrainConfig
+
+#: modules whose agents register themselves when imported
+AGENT_MODULES = ("pcljax.sac", "pcljax.td3")
+
+AGENTS: dict[str, type[Agent]] = {}
+
+
+def register(name: str) -> Callable[[type[Agent]], type[Agent]]:
+    """Class decorator: make an `Agent` available as `TrainConfig.agent = name`."""
+
+    def add(cls: type[Agent]) -> type[Agent]:
+        if name in AGENTS:
+            raise ValueError(f"agent {name!r} is already registered")
+        cls.name = name
+        AGENTS[name] = cls
+        return cls
+
+    return add
+
+
+def registered() -> list[str]:
+    """Names of the registered agents."""
+    for module in AGENT_MODULES:
+        importlib.import_module(module)
+    return sorted(AGENTS)
+
+
+class Agent:
+    """Base class and interface. Subclasses implement every method below; all are pure
+    and jit-able, and `hp` is the traced values of the agent's config section."""
+
+    #: the registry name, which is also the config section (set by `register`)
+    name: str = ""
+    #: loop iterations between redraws of the exploration state (None: at each update call)
+    redraw_every: int | None = None
+
+    @classmethod
+    def from_config(cls, config: Any, env: GoalEnv, obs_size: int) -> Agent:
+        """The agent of its config section for `env` (observations of `obs_size`)."""
+        raise NotImplementedError
+
+    def init(self, key: jax.Array, hp: dict) -> Any:
+        """A fresh agent state (with an `actor_params` field)."""
+        raise NotImplementedError
+
+    def deterministic_action(self, actor_params: Any, x: jax.Array) -> jax.Array:
+        """The noise-free action in [-1, 1]: evaluation and goal scoring use it."""
+        raise NotImplementedError
+
+    def init_exploration(self, key: jax.Array, actor_params: Any, num_envs: int,
+                         hp: dict) -> Any:
+        """The behaviour noise state of `num_envs` envs (any pytree, () if none; traced
+        noise scales of `hp` may live in it, as `explore` gets no `hp`)."""
+        return ()
+
+    def explore(self, actor_params: Any, x: jax.Array, exploration: Any,
+                key: jax.Array) -> jax.Array:
+        """Behaviour actions of a batch, with exploration noise."""
+        raise NotImplementedError
+
+    def redraw(self, exploration: Any, actor_params: Any, key: jax.Array) -> Any:
+        """A fresh exploration state (called at the steps where noise is redrawn)."""
+        return exploration
+
+    def update(self, state: Any, batch: dict, key: jax.Array, hp: dict) -> tuple[Any, dict]:
+        """One gradient step on a minibatch (x, action, reward, next_x, terminal, as
+        `replay.her_batch` draws it); returns the state and scalar metrics."""
+        raise NotImplementedError
+
+
+def make_agent(config: TrainConfig, env: GoalEnv, obs_size: int) -> Agent:
+    """The agent `config.agent` names, built from its config section."""
+    if config.agent not in registered():
+        raise ConfigError(f"unknown agent {config.agent!r}; choose one of "
+                          f"{', '.join(registered())}")
+    return AGENTS[config.agent].from_config(agent_config(config), env, obs_size)
+
+
+def agent_config(config: TrainConfig) -> AgentConfig:
+    """The config section of the agent `config.agent` names."""
+    return getattr(config, config.agent)
+
+
+# ------------------------------------------------------------- updating many runs
+#: `run_updates = "auto"` updates runs one after another on a CPU when the update is at
+#: least this large (batch size x critic multiply-adds per sample): the paper-like
+#: [400, 600, 600] / batch 900 is 5.4e8, the default [256, 256] / 256 is 1.7e7
+SEQUENTIAL_UPDATE_SIZE = 1e8
+
+
+def sequential_updates(config: TrainConfig, obs_size: int, env: GoalEnv) -> bool:
+    """Whether the agent updates of a batch's runs go one after another (`lax.map`)
+    rather than vmapped: on a CPU each large update already keeps every core busy, and
+    XLA's batched matmuls ran below its plain ones (paper config on 2 cores,
+    `benchmarks/run.py` loop rows: square21 maze, 4 runs, 136 vs 96 env steps/s); on
+    accelerators batching wins."""
+    if config.run_updates != "auto":
+        return config.run_updates == "sequential"
+    settings = agent_config(config)
+    widths = [obs_size + env.goal_size + env.action_size, *settings.hidden, 1]
+    macs = sum(a * b for a, b in zip(widths, widths[1:], strict=False))
+    # one CPU device only: a map over a run axis sharded across devices would gather it
+    return (jax.default_backend() == "cpu" and len(jax.local_devices()) == 1
+            and settings.batch_size * macs >= SEQUENTIAL_UPDATE_SIZE)
+
+
+def update_many(agent: Agent, state: Any, batches: dict, key: jax.Array,
+                hp: dict) -> tuple[Any, dict]:
+    """One run's updates, one after another, on pre-drawn minibatches (leading axis U);
+    metrics are their means."""
+    def one(state, inputs):
+        batch, key = inputs
+        return agent.update(state, batch, key, hp)
+
+    keys = jax.random.split(key, jax.tree.leaves(batches)[0].shape[0])
+    state, metrics = jax.lax.scan(one, state, (batches, keys))
+    return state, jax.tree.map(jnp.mean, metrics)
+
+
+def update_runs(agent: Agent, states: Any, batches: dict, keys: jax.Array, hp: dict,
+                sequential: bool) -> tuple[Any, dict]:
+    """`update_many` for every run (leading axis K): vmapped, or with `sequential` one
+    run after another."""
+    def one(args):
+        return update_many(agent, *args)
+
+    if sequential:
+        return jax.lax.map(one, (states, batches, keys, hp))
+    return jax.vmap(lambda *args: one(args))(states, batches, keys, hp)

@@ -1,0 +1,106 @@
+"""Chunk summaries: what one compiled chunk reports per run (reduced from its
+per-iteration trace inside the program), and the JSON record the host writes of it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pcljax import io
+
+
+def all_finite(tree: Any) -> jax.Array:
+    """Per run (leading axis), whether every float in `tree` is finite."""
+    leaves = jax.tree.leaves(tree)
+    flags = [jnp.all(jnp.isfinite(leaf.reshape(leaf.shape[0], -1)), axis=1)
+             for leaf in leaves if jnp.issubdtype(leaf.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(flags), axis=0) if flags else jnp.ones(leaves[0].shape[0], bool)
+
+
+def summarise(trace: dict, success: jax.Array, groups: tuple[str, ...]) -> dict:
+    """Per-run summaries of a chunk's per-iteration trace: arrays with leading axis K.
+    `groups`: the trace's groups of update metrics, in the order they are reported
+    (the agent's, then the curriculum model's where it has one)."""
+    episode = trace["episode"]
+    done = episode["done"].astype(jnp.float32)  # [I, K, E]
+    episodes = jnp.sum(done, axis=(0, 2))
+    summary = {
+        "coverage": jnp.mean(success, axis=-1),
+        "episodes": episodes,
+        "train_success_rate": jnp.sum(done * episode["success"], axis=(0, 2))
+        / jnp.maximum(episodes, 1),
+        "train_return": jnp.sum(done * episode["return"], axis=(0, 2)) / jnp.maximum(episodes, 1),
+    }
+    # the env step of each loss's first non-finite value (0: none), per run
+    summary["first_nonfinite"] = {}
+    never = jnp.iinfo(jnp.int32).max
+    for group in groups:
+        for name, values in trace.get(group, {}).items():
+            summary[name] = jnp.nanmean(values, axis=0)
+            bad = trace["ran"][group][:, None] & ~jnp.isfinite(values)  # [I, K]
+            first = jnp.min(jnp.where(bad, trace["env_steps"][:, None], never), axis=0)
+            summary["first_nonfinite"][f"{group} {name}"] = jnp.where(first == never, 0, first)
+    for name, values in episode["curriculum"].items():
+        counted = (done > 0) & jnp.isfinite(values)
+        summary[name] = jnp.sum(jnp.where(counted, values, 0.0), axis=(0, 2)) / jnp.sum(
+            counted, axis=(0, 2))
+    summary["chosen_goals"] = episode["goal"]  # [I, K, E, G], valid where done
+    summary["chosen_mask"] = episode["done"]
+    # each finished episode's outcome beside the diagnostics its goal was chosen with
+    summary["ended_goal"] = episode["ended_goal"]  # {name: [I, K, E]}, valid where done
+    summary["ended_success"] = episode["success"]
+    return summary
+
+
+def chosen_goals(summary: dict) -> list[list]:
+    """Per run, the goals chosen at episode starts during the chunk."""
+    goals = np.asarray(summary["chosen_goals"])  # [I, K, E, G]
+    mask = np.asarray(summary["chosen_mask"])  # [I, K, E]
+    return [goals[:, k][mask[:, k]].round(5).tolist() for k in range(goals.shape[1])]
+
+
+def goal_outcomes(summary: dict) -> list[list] | None:
+    """Per run, [score, quantile, success] of every episode that ended in the chunk whose
+    goal the curriculum's model chose (PCL after its warm-up; None for a curriculum
+    without scores): the data of the difficulty-signal report."""
+    ended = summary["ended_goal"]
+    if "chosen_score" not in ended:
+        return None
+    score = np.asarray(ended["chosen_score"])  # [I, K, E]
+    quantile = np.asarray(ended["chosen_quantile"])
+    success = np.asarray(summary["ended_success"])
+    valid = np.asarray(summary["chosen_mask"]) & np.isfinite(score)
+    return [np.stack([score[:, k][valid[:, k]].astype(float).round(7),
+                      quantile[:, k][valid[:, k]].astype(float).round(4),
+                      success[:, k][valid[:, k]].astype(float)], axis=1).tolist()
+            for k in range(score.shape[1])]
+
+
+def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict:
+    """The JSON record of one chunk's summaries (NaN as null, one value per run)."""
+    record = {"step": step, "env_steps_per_s": steps / seconds, "chunk_seconds": seconds}
+    for name, value in summary.items():
+        if name in ("chosen_goals", "chosen_mask", "first_nonfinite", "ended_goal",
+                    "ended_success"):
+            continue
+        record[name] = io.to_jsonable(value)
+    record["chosen_goals"] = chosen_goals(summary)
+    outcomes = goal_outcomes(summary)
+    if outcomes is not None:
+        record["goal_outcomes"] = outcomes
+    return record
+
+
+def divergence(summary: dict) -> str | None:
+    """What became non-finite first in a chunk ("sac critic_loss at env step 1200 of
+    run 0"), or None."""
+    first = None
+    for name, steps in summary["first_nonfinite"].items():
+        for run, step in enumerate(np.atleast_1d(steps)):
+            if step > 0 and (first is None or step < first[0]):
+                first = (int(step), name, run)
+    return None if first is None else f"{first[1]} at env step {first[0]} of run {first[2]}"
