@@ -7,9 +7,11 @@ stopped by Ctrl-C exits 130 after its checkpoint; a diverged run exits 1.
 from __future__ import annotations
 
 import contextlib
+import functools
+import inspect
 import json
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -33,31 +35,70 @@ def _root() -> None:
     """Goal-conditioned RL with probabilistic curriculum learning, in JAX."""
 
 
-EnvOption = Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")]
-CurriculumOption = Annotated[str | None, typer.Option(help="uniform or pcl.")]
-StepsOption = Annotated[int | None, typer.Option(help="Env steps per run.")]
-SeedsOption = Annotated[int | None, typer.Option(
-    help="Seeds seed..seed+K-1, for each combination of --vary.")]
-SeedOption = Annotated[int | None, typer.Option(help="First seed.")]
-NumEnvsOption = Annotated[int | None, typer.Option(help="Parallel envs per run.")]
-ConfigOption = Annotated[Path | None, typer.Option(
-    help="TOML or JSON config file, or the name of a packaged one (pcljax config list).")]
-StrategyOption = Annotated[str | None, typer.Option(
-    help="PCL selection strategy: uniform, weighted or multiweighted.")]
-AdaptiveOption = Annotated[bool | None, typer.Option(
-    "--adaptive-quantiles/--static-quantiles", help="PCL adaptive quantiles.")]
-SetOption = Annotated[list[str] | None, typer.Option(
-    "--set", help="Override any config field: --set sac.learning_rate=1e-3 (repeatable).")]
-VaryOption = Annotated[list[str] | None, typer.Option(
-    help="Vary a traced hyperparameter across runs, all in one compiled program: "
-         "--vary sac.learning_rate=1e-3,3e-4 (repeatable; runs = seeds x combinations).")]
+#: the options that describe a config, declared once: `train`, `sweep` and `config show`
+#: take them (`with_config_options`), each as a keyword of `resolve_options`
+CONFIG_OPTIONS = {
+    "env": Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")],
+    "curriculum": Annotated[str | None, typer.Option(help="uniform or pcl.")],
+    "agent": Annotated[str | None, typer.Option(
+        help="sac or td3 (its settings: the config section of that name).")],
+    "steps": Annotated[int | None, typer.Option(help="Env steps per run.")],
+    "seeds": Annotated[int | None, typer.Option(
+        help="Seeds seed..seed+K-1: for each combination of --vary (train), for each "
+             "trial (sweep).")],
+    "seed": Annotated[int | None, typer.Option(help="First seed.")],
+    "num_envs": Annotated[int | None, typer.Option(help="Parallel envs per run.")],
+    "config": Annotated[Path | None, typer.Option(
+        help="TOML or JSON config file, or the name of a packaged one (pcljax config list).")],
+    "strategy": Annotated[str | None, typer.Option(
+        help="PCL selection strategy: uniform, weighted or multiweighted.")],
+    "adaptive_quantiles": Annotated[bool | None, typer.Option(
+        "--adaptive-quantiles/--static-quantiles", help="PCL adaptive quantiles.")],
+    "overrides": Annotated[list[str] | None, typer.Option(
+        "--set", help="Override any config field: --set sac.learning_rate=1e-3 (repeatable).")],
+    "vary": Annotated[list[str] | None, typer.Option(
+        help="Vary a traced hyperparameter across runs, all in one compiled program: "
+             "--vary sac.learning_rate=1e-3,3e-4 (repeatable; runs = seeds x combinations).")],
+}
 
 
-def resolve_options(config, overrides, vary, strategy, adaptive_quantiles, **fields):
-    """The config the options describe; refuses bad input (exit 2)."""
+def option_flag(name: str) -> str:
+    """The command-line spelling of a config option ("overrides" -> "--set")."""
+    return "--set" if name == "overrides" else "--" + name.replace("_", "-")
+
+
+def with_config_options(vary: bool = True) -> Callable[[Callable], Callable]:
+    """Give a command the `CONFIG_OPTIONS` (less --vary unless `vary`); it receives their
+    values as one dict, `options`."""
+    names = [name for name in CONFIG_OPTIONS if vary or name != "vary"]
+
+    def decorate(command: Callable) -> Callable:
+        own = inspect.signature(command, eval_str=True)
+        params = [p for p in own.parameters.values() if p.name != "options"]
+        added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None,
+                                   annotation=CONFIG_OPTIONS[name]) for name in names]
+
+        @functools.wraps(command)
+        def with_options(**values):
+            return command(options={name: values.pop(name) for name in names}, **values)
+
+        # keyword-only, so the config options can come first in --help
+        params = [*added, *(p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in params)]
+        with_options.__signature__ = own.replace(parameters=params)
+        with_options.__annotations__ = {p.name: p.annotation for p in params}
+        return with_options
+
+    return decorate
+
+
+def resolve_options(options: dict):
+    """The config that `CONFIG_OPTIONS` values describe; refuses bad input (exit 2)."""
     from pcljax.config import ConfigError, resolve
 
-    overrides = list(overrides or [])
+    options = dict(options)
+    config, vary = options.pop("config"), options.pop("vary", None)
+    strategy, adaptive_quantiles = options.pop("strategy"), options.pop("adaptive_quantiles")
+    overrides = list(options.pop("overrides") or [])
     varied = set()
     for item in vary or []:
         name, _, values = item.partition("=")
@@ -75,7 +116,7 @@ def resolve_options(config, overrides, vary, strategy, adaptive_quantiles, **fie
     if adaptive_quantiles is not None:
         overrides.insert(0, f"pcl.adaptive_quantiles={str(adaptive_quantiles).lower()}")
     try:
-        return resolve(config, overrides, **fields)
+        return resolve(config, overrides, **options)
     except ConfigError as error:
         fail(str(error))
 
@@ -103,20 +144,11 @@ def stops_reported(out: Path) -> Iterator[None]:
 
 
 @app.command()
+@with_config_options()
 def train(
-    env: EnvOption = None,
-    curriculum: CurriculumOption = None,
-    steps: StepsOption = None,
-    seeds: SeedsOption = None,
-    seed: SeedOption = None,
-    num_envs: NumEnvsOption = None,
+    options: dict,
     out: Annotated[Path | None, typer.Option(
         help="Run folder (default runs/<env>-<curriculum>-<time>).")] = None,
-    config: ConfigOption = None,
-    strategy: StrategyOption = None,
-    adaptive_quantiles: AdaptiveOption = None,
-    overrides: SetOption = None,
-    vary: VaryOption = None,
     resume: Annotated[Path | None, typer.Option(
         help="Continue the stopped run in this folder from its newest checkpoint (takes "
              "no config options).")] = None,
@@ -127,8 +159,8 @@ def train(
         help="TensorBoard events in RUN/tensorboard (default: if tensorboardX is installed).")
     ] = None,
 ) -> None:
-    """Train K runs of SAC with a goal curriculum; write config, metrics, checkpoints and
-    the coverage plot."""
+    """Train K runs of an agent (SAC by default) with a goal curriculum; write config,
+    metrics, checkpoints and the coverage plot."""
     import time
 
     from pcljax import io, runner
@@ -136,13 +168,10 @@ def train(
 
     tensorboard = tensorboard_choice(tensorboard)
     if resume is not None:
-        given = [name for name, value in dict(
-            env=env, curriculum=curriculum, steps=steps, seeds=seeds, seed=seed,
-            num_envs=num_envs, out=out, config=config, strategy=strategy,
-            adaptive_quantiles=adaptive_quantiles, set=overrides, vary=vary).items()
-            if value is not None and value != []] + (["overwrite"] if overwrite else [])
+        given = [option_flag(name) for name, value in {**options, "out": out}.items()
+                 if value is not None and value != []] + (["--overwrite"] if overwrite else [])
         if given:
-            fail(f"--resume continues the run with its own config; drop --{given[0]}")
+            fail(f"--resume continues the run with its own config; drop {given[0]}")
         try:
             cfg = io.open_run(resume)
             with stops_reported(resume):
@@ -150,9 +179,7 @@ def train(
         except (io.RunDirError, ConfigError, ValueError) as error:
             fail(str(error))
     else:
-        cfg = resolve_options(config, overrides, vary, strategy, adaptive_quantiles,
-                              env=env, curriculum=curriculum, steps=steps, seeds=seeds,
-                              seed=seed, num_envs=num_envs)
+        cfg = resolve_options(options)
         try:
             if out is None:
                 out = Path("runs") / f"{cfg.env.replace('/', '-')}-{cfg.curriculum}-" \
@@ -170,7 +197,9 @@ def train(
 
 
 @app.command()
+@with_config_options(vary=False)
 def sweep(
+    options: dict,
     study: Annotated[str, typer.Option(help="Study name in the storage.")] = "pcljax",
     storage: Annotated[str, typer.Option(
         help="Optuna storage: an RDB URL (sqlite:///sweep.db, postgresql://...) or "
@@ -188,16 +217,6 @@ def sweep(
     prune: Annotated[bool, typer.Option(
         help="Stop trials below the median coverage of finished ones.")] = True,
     sampler_seed: Annotated[int | None, typer.Option(help="Seed of the TPE sampler.")] = None,
-    env: EnvOption = None,
-    curriculum: CurriculumOption = None,
-    steps: StepsOption = None,
-    seeds: Annotated[int | None, typer.Option(help="Seeds per trial.")] = None,
-    seed: SeedOption = None,
-    num_envs: NumEnvsOption = None,
-    config: ConfigOption = None,
-    strategy: StrategyOption = None,
-    adaptive_quantiles: AdaptiveOption = None,
-    overrides: SetOption = None,
 ) -> None:
     """Tune hyperparameters with Optuna's TPE over the paper's bounds table; the
     objective is final coverage. Other values come from the config and options."""
@@ -209,9 +228,7 @@ def sweep(
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # our own lines say what happens
 
-    base = resolve_options(config, overrides, None, strategy, adaptive_quantiles, env=env,
-                           curriculum=curriculum, steps=steps, seeds=seeds, seed=seed,
-                           num_envs=num_envs)
+    base = resolve_options(options)
     console = Console(stderr=True)
     try:
         tuning.check_base(base, trials, batch, space)
@@ -353,27 +370,16 @@ def plot(
 
 
 @config_app.command("show")
+@with_config_options()
 def config_show(
-    env: EnvOption = None,
-    curriculum: CurriculumOption = None,
-    steps: StepsOption = None,
-    seeds: SeedsOption = None,
-    seed: SeedOption = None,
-    num_envs: NumEnvsOption = None,
-    config: ConfigOption = None,
-    strategy: StrategyOption = None,
-    adaptive_quantiles: AdaptiveOption = None,
-    overrides: SetOption = None,
-    vary: VaryOption = None,
+    options: dict,
     as_json: Annotated[bool, typer.Option("--json", help="JSON instead of TOML.")] = False,
 ) -> None:
     """Print the resolved config (defaults filled in) that `pcljax train` with the same
     options would run."""
     from pcljax.config import to_dict, to_toml
 
-    cfg = resolve_options(config, overrides, vary, strategy, adaptive_quantiles, env=env,
-                          curriculum=curriculum, steps=steps, seeds=seeds, seed=seed,
-                          num_envs=num_envs)
+    cfg = resolve_options(options)
     from pcljax import io
     from pcljax.config import ConfigError
     from pcljax.trainer import make_train

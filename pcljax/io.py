@@ -30,10 +30,11 @@ RUNS_FILE = "runs.json"
 #: the package version and folder format that wrote the run
 VERSION_FILE = "pcljax.json"
 #: layout of run folders and checkpoints; a folder of another format is refused
-FOLDER_FORMAT = 5
+FOLDER_FORMAT = 6
 #: earlier formats whose config and metrics this version still reads (plots, reports);
-#: their checkpoints it cannot restore (format 5 added PCLState.model_changed)
-METRICS_FORMATS = (4, FOLDER_FORMAT)
+#: their checkpoints it cannot restore (format 5 added PCLState.model_changed, format 6
+#: the learning rates inside the optimiser states)
+METRICS_FORMATS = (4, 5, FOLDER_FORMAT)
 #: checkpoints kept: the newest and the one before it
 CHECKPOINTS_KEPT = 2
 

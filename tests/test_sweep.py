@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from pcljax import sweep
 from pcljax.cli import app
 from pcljax.config import ConfigError, hyperparameters, resolve
-from pcljax.trainer import run_keys, stack_hyperparameters
+from pcljax.runs import run_keys, stack_hyperparameters, trial_batch
 
 # 2 evaluations per trial (at 400 and 800 env steps)
 STEPS = 800
@@ -101,7 +101,7 @@ def fake_program(diverging_run=None):
     1000 (so a curve tells which trial's runs it came from); `diverging_run` turns
     non-finite in the first chunk."""
 
-    def chunk(state, hp, n):
+    def chunk(state, hp):
         runs = state["runs"]
         bad = np.zeros(len(runs), int)
         if diverging_run is not None and state["chunks"] == 0:
@@ -110,9 +110,11 @@ def fake_program(diverging_run=None):
                    "first_nonfinite": {"sac actor_loss": bad}}
         return {"runs": runs, "chunks": state["chunks"] + 1}, summary
 
-    return sweep.Program(trainer=types.SimpleNamespace(chunk_sizes=lambda: [200] * 4),
-                         init=lambda keys, hp: {"runs": np.arange(len(keys)), "chunks": 0},
-                         chunk=chunk)
+    trainer = types.SimpleNamespace(chunk_sizes=lambda: [200] * 4,
+                                    config=types.SimpleNamespace(num_envs=1))
+    return types.SimpleNamespace(
+        trainer=trainer, init=lambda keys, hp: {"runs": np.arange(len(keys)), "chunks": 0},
+        compiled=lambda state, hp, iterations, evaluate=True: chunk)
 
 
 @pytest.mark.parametrize("pruned, diverging_run", [(1, None), (None, 0), (2, 3)])
@@ -159,7 +161,7 @@ def test_a_batch_of_trials_is_laid_out_like_vary(base, tiny_overrides):
     (whose runs train like separate ones, tests/test_pcl.py)."""
     rates = [3e-4, 1e-3, 2e-3]
     configs = [sweep.trial_config(base, {"sac.learning_rate": r}) for r in rates]
-    keys, hp = sweep.batch_inputs(configs)
+    keys, hp = trial_batch(configs)
     varied = resolve(overrides=[*tiny_overrides, f"vary.sac.learning_rate={json.dumps(rates)}"],
                      steps=STEPS, seeds=2)
     expected = stack_hyperparameters(varied)
