@@ -43,8 +43,10 @@ Callback = Callable[[ChunkResult], "np.ndarray | None"]
 
 class Program:
     """A trainer's `init` and its chunks, each chunk compiled ahead of time once per
-    (iterations, evaluate, batch shape). `donate`: chunks reuse their input state's
-    buffers (faster; the state before a chunk is then gone, so only for timing)."""
+    (iterations, evaluate, batch shapes and shardings: a chunk's output may be laid out
+    over several devices unlike its input, and a compiled chunk takes only the layout it
+    was compiled for). `donate`: chunks reuse their input state's buffers (faster; the
+    state before a chunk is then gone, so only for timing)."""
 
     def __init__(self, trainer: Trainer, donate: bool = False):
         self.trainer = trainer
@@ -55,8 +57,10 @@ class Program:
 
     def compiled(self, state: TrainState, hp: dict, iterations: int,
                  evaluate: bool = True) -> Callable[[TrainState, dict], tuple]:
-        """The compiled chunk of `iterations` iterations for this batch's shapes."""
-        shapes = jax.tree.map(lambda x: (np.shape(x), x.dtype), (state, hp))
+        """The compiled chunk of `iterations` iterations for this batch's shapes and
+        device layout."""
+        shapes = jax.tree.map(lambda x: (np.shape(x), x.dtype, getattr(x, "sharding", None)),
+                              (state, hp))
         key = (iterations, evaluate, jax.tree.structure(shapes), tuple(jax.tree.leaves(shapes)))
         if key not in self._compiled:
             self._compiled[key] = self._chunk.lower(state, hp, iterations, evaluate).compile()

@@ -63,6 +63,11 @@ def refuse(runner, tmp_path, *args, match):
     (["--curriculum", "pcl", "--vary", "pcl.beta1=1,2"], "without pcl.strategy multiweighted"),
     (["--curriculum", "pcl", "--vary", "pcl.q_upper=0.5,0.95", "--set", "pcl.q_lower=0.6"],
      "vary combination pcl.q_upper=0.5: pcl.q_lower (0.6) must be below"),
+    (["--agent", "ddpg"], "agent must be one of sac, td3, got 'ddpg'"),
+    (["--vary", "td3.action_noise=0.1,0.2"], "has no effect without agent td3"),
+    (["--agent", "td3", "--vary", "sac.tau=0.01,0.02"], "has no effect without agent sac"),
+    (["--agent", "td3", "--set", "td3.policy_delay=0"], "td3.policy_delay must be >= 1"),
+    (["--agent", "td3", "--set", "td3.batch_size=9999999"], "larger than replay.capacity"),
 ])
 def test_refusals(runner, tmp_path, args, match):
     refuse(runner, tmp_path, *args, match=match)
@@ -145,3 +150,19 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
     again = runner.invoke(app, ["train", "--steps", "800", "--out", str(out), "--config",
                                 str(config), "--no-progress", "--overwrite", *sets])
     assert again.exit_code == 0, again.output
+
+
+def test_the_config_options_are_the_same_for_train_sweep_and_config_show(runner):
+    """Declared once (`cli.CONFIG_OPTIONS`): each command takes every one of them."""
+    import typer.main
+
+    from pcljax.cli import CONFIG_OPTIONS
+
+    commands = typer.main.get_command(app).commands
+    for command, skipped in ((commands["train"], set()), (commands["sweep"], {"vary"}),
+                             (commands["config"].commands["show"], set())):
+        assert set(CONFIG_OPTIONS) - skipped <= {p.name for p in command.params}, command.name
+    assert "vary" not in {p.name for p in commands["sweep"].params}
+    shown = runner.invoke(app, ["config", "show", "--json", "--agent", "td3", "--seeds", "2"])
+    resolved = json.loads(shown.stdout)
+    assert resolved["agent"] == "td3" and resolved["seeds"] == 2

@@ -42,18 +42,15 @@ def test_two_devices_match_one(tiny_overrides):
 SWEEP_SCRIPT = """
 import json, sys
 import jax, optuna
-from pcljax import sweep
+from pcljax import loop, sweep
 from pcljax.config import resolve
 base = resolve(overrides=json.loads(sys.argv[1]), steps=800, seeds=1)
 devices = []
-build = sweep.Program.build
-def recording(config):
-    program = build(config)
-    def chunk(state, hp, n):
+class Recording(loop.Program):
+    def compiled(self, state, hp, iterations, evaluate=True):
         devices.append(len(jax.tree.leaves(state.runs.agent)[0].sharding.device_set))
-        return program.chunk(state, hp, n)
-    return sweep.Program(program.trainer, program.init, chunk)
-sweep.Program.build = recording
+        return super().compiled(state, hp, iterations, evaluate)
+sweep.Program = Recording
 study = optuna.create_study(direction="maximize")
 for rate in (3e-4, 1e-3):
     study.enqueue_trial({"sac.learning_rate": rate})

@@ -244,7 +244,8 @@ def test_damaged_folders_are_refused(runner, finished_run, tmp_path, how, match)
     (["--set", "sac.tau=0.1"], "drop --set"),
     (["--overwrite"], "drop --overwrite"),
     (["--seed", "0"], "drop --seed"),
-    (["--static-quantiles"], "drop --adaptive_quantiles"),
+    (["--static-quantiles"], "drop --adaptive-quantiles"),
+    (["--agent", "td3"], "drop --agent"),
 ])
 def test_resume_takes_no_config_options(runner, finished_run, args, match):
     refused(runner.invoke(app, ["train", "--resume", str(finished_run), *args]), match)

@@ -230,3 +230,30 @@ def test_cli_sweep_on_a_journal_file(tmp_path, tiny_overrides):
     assert json.loads(json.dumps(study.user_attrs["base_config"]))["steps"] == STEPS
     refused = CliRunner().invoke(app, ["sweep", "--storage", "nowhere", "--steps", "800"])
     assert refused.exit_code == 2 and "neither an RDB URL" in refused.output
+
+
+def test_traced_values_are_those_declared_on_their_fields():
+    """`TRACED`, the `hp` tree, the `--vary` conditions and the sweep's acts-in rule all
+    come from the `traced(...)` declarations of the config fields."""
+    import dataclasses
+
+    from pcljax import config as cfg
+
+    declared = []
+    for section in (cfg.SACConfig, cfg.TD3Config, cfg.ReplayConfig, cfg.PCLConfig,
+                    cfg.MDNConfig):
+        declared += [f.name for f in dataclasses.fields(section) if f.metadata.get("traced")]
+    assert sorted(name.rsplit(".", 1)[1] for name in cfg.TRACED) == sorted(declared)
+    base = resolve(curriculum="pcl", overrides=['pcl.strategy="multiweighted"'])
+    hp = cfg.hyperparameters(base)
+    assert sorted(f"{group}.{key}" for group, values in hp.items() for key in values) == \
+        sorted(".".join(name.split(".")[-2:]) for name in cfg.TRACED)
+    assert float(hp["td3"]["target_noise"]) == pytest.approx(base.td3.target_noise)
+    assert cfg.inactive_reason(base, "pcl.beta1") is None
+    assert cfg.inactive_reason(base, "pcl.alpha") == "pcl.adaptive_quantiles"
+    assert cfg.inactive_reason(base, "td3.tau") == "agent td3"
+    assert cfg.inactive_reason(resolve(), "pcl.mdn.train_every") == "curriculum pcl"
+    assert sweep.Param("pcl.mdn.train_every", 2, 10).acts_in(base)
+    assert not sweep.Param("pcl.beta1", 0, 2).acts_in(resolve(curriculum="pcl"))
+    noisier = dataclasses.replace(base, td3=dataclasses.replace(base.td3, action_noise=0.3))
+    assert sweep.shape_key(noisier) == sweep.shape_key(base)
