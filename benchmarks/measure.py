@@ -31,8 +31,6 @@ SAC_SETTINGS = {
     "medium": ([256, 256], 256, 1),
     "paper": ([400, 600, 600], 900, 14),
 }
-#: timing overrides: learning from the first step a batch can be drawn
-MEASURE = ["sac.warmup_steps=0", "pcl.warmup_episodes=0"]
 
 
 
@@ -54,11 +52,13 @@ def machine() -> dict:
             "jax": jax.__version__}
 
 
-def overrides(name: str) -> list[str]:
-    """Config overrides of SAC setting `name`, plus the timing overrides."""
+def overrides(name: str, agent: str = "sac") -> list[str]:
+    """Config overrides of setting `name` for `agent`'s section, plus the timing
+    overrides: learning from the first step a batch can be drawn."""
     hidden, batch_size, train_every = SAC_SETTINGS[name]
-    return [f"sac.hidden={hidden}", f"sac.batch_size={batch_size}",
-            f"sac.train_every={train_every}", *MEASURE]
+    return [f"agent={agent}", f"{agent}.hidden={hidden}", f"{agent}.batch_size={batch_size}",
+            f"{agent}.train_every={train_every}", f"{agent}.warmup_steps=0",
+            "pcl.warmup_episodes=0"]
 
 
 def best_seconds(fn: Callable[[], object], repeats: int = 5) -> float:
@@ -125,10 +125,11 @@ def _one_run(env: str, curriculum: str, settings: list[str]):
     return config, trainer, run, jax.tree.map(lambda v: v[0], hp)
 
 
-def component_costs(env: str, config_name: str, peak_gflops: float, fused: int = 10) -> list:
-    """Time, FLOPs and fraction of the matmul peak of the SAC update, the MDN update, one
+def component_costs(env: str, config_name: str, peak_gflops: float, fused: int = 10,
+                    agent: str = "sac") -> list:
+    """Time, FLOPs and fraction of the matmul peak of the agent's update, the MDN update, one
     goal proposal and one acting step (per env), each at `config_name` on `env` (one run)."""
-    config, trainer, run, hp = _one_run(env, "pcl", overrides(config_name))
+    config, trainer, run, hp = _one_run(env, "pcl", overrides(config_name, agent))
     agent, cur = trainer.agent, trainer.curriculum
     B, Bm = trainer.settings.batch_size, config.pcl.mdn.batch_size
     obs, goal = trainer.obs_size, trainer.env.goal_size
@@ -188,7 +189,7 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
 
 
 def flops_per_env_step(components: list, loop: dict) -> float:
-    """The loop's FLOPs per env step (per run): SAC and MDN updates at their schedules,
+    """The loop's FLOPs per env step (per run): agent and MDN updates at their schedules,
     a proposal per episode and the acting step."""
     by_name = {row["component"]: row["gflop"] * 1e9 for row in components}
     every = loop["schedule"]
@@ -251,15 +252,15 @@ class LoopProgram(NamedTuple):
 
 def loop_program(env: str, curriculum: str, config_name: str, seeds: int,
                  total_steps: int, hp_batch: Callable | None = None,
-                 extra: tuple[str, ...] = ()) -> LoopProgram:
+                 extra: tuple[str, ...] = (), agent: str = "sac") -> LoopProgram:
     """The loop of `seeds` runs compiled for chunks of about `total_steps` env steps of
     all runs together (a whole number of update periods, and at least one episode per
     run, so each chunk holds its goal proposals).
 
     `hp_batch(config) -> hp`: hyperparameters that differ per run (default: the same);
-    `extra`: further config overrides."""
+    `extra`: further config overrides; `agent`: the agent the setting is applied to."""
     config = resolve(env=env, curriculum=curriculum, seeds=seeds,
-                     overrides=[*overrides(config_name), *extra])
+                     overrides=[*overrides(config_name, agent), *extra])
     trainer = make_train(config)
     period = math.lcm(trainer.train_period, trainer.learn_period or 1)
     per_run = max(total_steps // seeds, trainer.env.episode_length)
@@ -274,11 +275,13 @@ def loop_program(env: str, curriculum: str, config_name: str, seeds: int,
 
 def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
                     total_steps: int, hp_batch: Callable | None = None,
-                    extra: tuple[str, ...] = (), desynchronise: bool = False) -> dict:
+                    extra: tuple[str, ...] = (), desynchronise: bool = False,
+                    agent: str = "sac") -> dict:
     """Aggregate env steps/s of the training loop (coverage evaluation excluded) over
     about `total_steps` env steps of all `seeds` runs, once learning has started
     (arguments as `loop_program`'s; `desynchronise` as `LoopProgram.warm`'s)."""
-    program = loop_program(env, curriculum, config_name, seeds, total_steps, hp_batch, extra)
+    program = loop_program(env, curriculum, config_name, seeds, total_steps, hp_batch, extra,
+                           agent)
     config, trainer = program.config, program.trainer
     seconds = program.timed(program.warm(desynchronise)).seconds
     steps = seeds * program.iterations * config.num_envs

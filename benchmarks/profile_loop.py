@@ -30,6 +30,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--env", default="dc_motor")
     parser.add_argument("--config", default="paper", choices=list(SAC_SETTINGS))
     parser.add_argument("--curriculum", default="pcl", choices=["uniform", "pcl"])
+    parser.add_argument("--agent", default="sac", choices=["sac", "td3"])
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--steps", type=int, default=2800, help="env steps per run traced")
     parser.add_argument("--top", type=int, default=25, help="kernels listed")
@@ -67,7 +68,7 @@ def kernel_table(trace_file: Path) -> tuple[collections.Counter, collections.Cou
 def main() -> None:
     args = parse_args()
     program = loop_program(args.env, args.curriculum, args.config, args.runs,
-                           args.steps * args.runs)
+                           args.steps * args.runs, agent=args.agent)
     state = program.warm()
     iterations = program.iterations
     t0 = time.perf_counter()

@@ -37,8 +37,9 @@ PEER_CAPACITY = {"brax": 1_000_000, "rejax": 131_072}
 LOOP_STEPS = {"small": 3000, "medium": 1500, "paper": 700}
 BASELINE_STEPS = {"small": 1000, "medium": 500, "paper": 700}
 BASELINE_TASKS = ("dc_motor", "PointMaze_UMaze-v3")
-#: the spread of traced hyperparameters in the "hp batch" rows (run r takes value r mod n)
-HP_SPREAD = {"sac.learning_rate": [3e-4, 1e-3, 3e-3], "sac.tau": [0.005, 0.01],
+#: the spread of traced hyperparameters in the "hp batch" rows (run r takes value r mod n;
+#: "agent." names the agent's section)
+HP_SPREAD = {"agent.learning_rate": [3e-4, 1e-3, 3e-3], "agent.tau": [0.005, 0.01],
              "pcl.q_lower": [0.1, 0.2, 0.3], "pcl.q_upper": [0.8, 0.9],
              "pcl.mdn.learning_rate": [3e-4, 1e-3]}
 
@@ -50,6 +51,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--envs", nargs="+", default=["dc_motor", "point_maze/square21"])
     parser.add_argument("--configs", nargs="+", default=["medium", "paper"],
                         choices=list(LOOP_STEPS), help="SAC settings of the loop section")
+    parser.add_argument("--agent", default="sac", choices=["sac", "td3"],
+                        help="the agent of the components and loop sections")
     parser.add_argument("--runs", type=int, nargs="+", default=[1, 4, 16],
                         help="batch sizes (vmapped seeds) of the loop section")
     parser.add_argument("--desynchronise", action="store_true",
@@ -116,7 +119,7 @@ def main() -> None:
     def costs(env: str, config: str) -> list:
         if (env, config) not in components:
             components[env, config] = measure.component_costs(
-                env, config, peak["matmul_peak_gflops"])
+                env, config, peak["matmul_peak_gflops"], agent=args.agent)
         return components[env, config]
 
     if "components" in args.sections:
@@ -146,7 +149,7 @@ def main() -> None:
         hp_batch = (lambda c: spread_hyperparameters(c, runs)) if spread else None
         row = measure.loop_throughput(env, curriculum, config, runs,
                                       int(LOOP_STEPS[config] * scale * 4), hp_batch, extra,
-                                      desynchronise)
+                                      desynchronise, args.agent)
         bound = measure.flops_per_env_step(costs(env, config), row)  # NaN if uncounted
         row["bound_steps_per_s"] = peak["matmul_peak_gflops"] * 1e9 / bound
         row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]
@@ -268,7 +271,8 @@ def spread_hyperparameters(config, runs: int) -> dict:
 
     per_run = []
     for r in range(runs):
-        vary = {name: [values[r % len(values)]] for name, values in HP_SPREAD.items()}
+        vary = {name.replace("agent.", f"{config.agent}.", 1): [values[r % len(values)]]
+                for name, values in HP_SPREAD.items()}
         ((_, variant),) = variants(dataclasses.replace(config, vary=vary))
         per_run.append(hyperparameters(variant))
     return jax.tree.map(lambda *v: jnp.stack(v), *per_run)
