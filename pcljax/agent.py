@@ -6,46 +6,24 @@ An agent sees x = concat(obs, goal). Its state is a pytree with an `actor_params
 field (what acting, evaluation and goal scoring read). Settings live in the config
 section named like the agent (`sac`, `td3`), an `AgentConfig`; that section's traced
 values arrive as `hp` at call time. To add an agent: one file whose class subclasses
-`Agent` under `@register("name")`, a config section of that name, and one line in
-`AGENT_MODULES`.
+`Agent` under `@register("name")`, a config section of that name, and its module in
+the `AGENTS` line below.
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
 from envs.base import GoalEnv
-from pcljax.config import AgentConfig, ConfigError, TrainConfig
+from pcljax.config import AgentConfig, TrainConfig
+from pcljax.registry import Registry
 
-#: modules whose agents register themselves when imported
-AGENT_MODULES = ("pcljax.sac", "pcljax.td3")
-
-AGENTS: dict[str, type[Agent]] = {}
-
-
-def register(name: str) -> Callable[[type[Agent]], type[Agent]]:
-    """Class decorator: make an `Agent` available as `TrainConfig.agent = name`."""
-
-    def add(cls: type[Agent]) -> type[Agent]:
-        if name in AGENTS:
-            raise ValueError(f"agent {name!r} is already registered")
-        cls.name = name
-        AGENTS[name] = cls
-        return cls
-
-    return add
-
-
-def registered() -> list[str]:
-    """Names of the registered agents."""
-    for module in AGENT_MODULES:
-        importlib.import_module(module)
-    return sorted(AGENTS)
+#: the agents by name; their modules register them when imported
+AGENTS = Registry("agent", ("pcljax.sac", "pcljax.td3"))
+register = AGENTS.register
 
 
 class Agent:
@@ -93,10 +71,7 @@ class Agent:
 
 def make_agent(config: TrainConfig, env: GoalEnv, obs_size: int) -> Agent:
     """The agent `config.agent` names, built from its config section."""
-    if config.agent not in registered():
-        raise ConfigError(f"unknown agent {config.agent!r}; choose one of "
-                          f"{', '.join(registered())}")
-    return AGENTS[config.agent].from_config(agent_config(config), env, obs_size)
+    return AGENTS.get(config.agent).from_config(agent_config(config), env, obs_size)
 
 
 def agent_config(config: TrainConfig) -> AgentConfig:

@@ -17,53 +17,30 @@ in `learn(state, key, replay, hp)`, which the trainer calls every `learn_every` 
 steps (None: never). All are pure and jit-able; `state` is any pytree.
 
 To add a curriculum: one file whose class subclasses `Curriculum` under
-`@register("name")`, and one line in `CURRICULUM_MODULES`.
+`@register("name")`, and its module in the `CURRICULA` line below.
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from typing import Any
 
 import jax
 
 from envs.base import GoalEnv
-from pcljax.config import ConfigError, TrainConfig
+from pcljax.config import TrainConfig
+from pcljax.registry import Registry
 
 Policy = Callable[[jax.Array, jax.Array], jax.Array]
 
-#: modules whose curricula register themselves when imported (beside this one's)
-CURRICULUM_MODULES = ("pcljax.pcl",)
-
-CURRICULA: dict[str, type[Curriculum]] = {}
-
-
-def register(name: str) -> Callable[[type[Curriculum]], type[Curriculum]]:
-    """Class decorator: make a `Curriculum` available as `TrainConfig.curriculum = name`."""
-
-    def add(cls: type[Curriculum]) -> type[Curriculum]:
-        if name in CURRICULA:
-            raise ValueError(f"curriculum {name!r} is already registered")
-        CURRICULA[name] = cls
-        return cls
-
-    return add
-
-
-def registered() -> list[str]:
-    """Names of the registered curricula."""
-    for module in CURRICULUM_MODULES:
-        importlib.import_module(module)
-    return sorted(CURRICULA)
+#: the curricula by name; their modules register them when imported (this one's too)
+CURRICULA = Registry("curriculum", ("pcljax.pcl",))
+register = CURRICULA.register
 
 
 def make_curriculum(config: TrainConfig, env: GoalEnv) -> Curriculum:
     """The curriculum `config.curriculum` names, for `env`."""
-    if config.curriculum not in registered():
-        raise ConfigError(f"unknown curriculum {config.curriculum!r}; choose one of "
-                          f"{', '.join(registered())}")
-    return CURRICULA[config.curriculum].from_config(env, config)
+    return CURRICULA.get(config.curriculum).from_config(env, config)
 
 
 class Curriculum:

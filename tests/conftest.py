@@ -8,6 +8,8 @@ import shutil
 import tempfile
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from pcljax.config import resolve
@@ -32,6 +34,20 @@ TINY = [
     "eval_every=400",
     "env_options.episode_length=40",
 ]
+
+
+@pytest.fixture(scope="session")
+def agent_batch():
+    """A minibatch of 32 transitions as agents take them: x = obs (3) ++ goal (2), 2-d
+    actions, 0/1 rewards and terminals."""
+    rng = np.random.default_rng(0)
+    return {
+        "x": jnp.asarray(rng.normal(size=(32, 5)), jnp.float32),
+        "action": jnp.asarray(rng.uniform(-1, 1, size=(32, 2)), jnp.float32),
+        "reward": jnp.asarray(rng.integers(0, 2, 32), jnp.float32),
+        "next_x": jnp.asarray(rng.normal(size=(32, 5)), jnp.float32),
+        "terminal": jnp.asarray(rng.integers(0, 2, 32), jnp.float32),
+    }
 
 
 @pytest.fixture(scope="session")

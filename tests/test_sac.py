@@ -14,17 +14,10 @@ HP = {"learning_rate": jnp.float32(1e-3), "gamma": jnp.float32(0.9), "tau": jnp.
 
 
 @pytest.fixture(scope="module")
-def agent():
+def agent(agent_batch):
     sac = SAC(obs_size=3, goal_size=2, action_size=2, hidden=(16, 16))
     state = sac.init(jax.random.key(0), HP)
-    rng = np.random.default_rng(0)
-    batch = {
-        "x": jnp.asarray(rng.normal(size=(32, 5)), jnp.float32),
-        "action": jnp.asarray(rng.uniform(-1, 1, size=(32, 2)), jnp.float32),
-        "reward": jnp.asarray(rng.integers(0, 2, 32), jnp.float32),
-        "next_x": jnp.asarray(rng.normal(size=(32, 5)), jnp.float32),
-        "terminal": jnp.asarray(rng.integers(0, 2, 32), jnp.float32),
-    }
+    batch = agent_batch
     # make the target differ from the online critic so the test sees which is used
     state = state._replace(target_critic_params=jax.tree.map(
         lambda p: p * 0.5, state.critic_params))
