@@ -30,7 +30,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--env", default="dc_motor")
     parser.add_argument("--config", default="paper", choices=list(SAC_SETTINGS))
     parser.add_argument("--curriculum", default="pcl", choices=["uniform", "pcl"])
-    parser.add_argument("--agent", default="sac", choices=["sac", "td3"])
+    parser.add_argument("--agent", default="sac", help="a registered agent (sac, td3)")
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--steps", type=int, default=2800, help="env steps per run traced")
     parser.add_argument("--top", type=int, default=25, help="kernels listed")

@@ -7,8 +7,9 @@
 
 Sections:
   peak        float32 matmul GFLOP/s of this machine: the roofline's ceiling
-  components  SAC update, MDN update, goal proposal (M = 1000), acting step: time, FLOPs
-              (XLA cost analysis) and achieved GFLOP/s as a fraction of the peak
+  components  agent update (--agent; SAC by default), MDN update, goal proposal (M = 1000),
+              acting step: time, FLOPs (XLA cost analysis) and achieved GFLOP/s as a
+              fraction of the peak
   loop        env steps/s of the training loop (PCL and uniform; DC motor and the 21x21
               maze), compile apart, 1 run and vmapped batches of runs, a batch whose runs
               differ in traced hyperparameters, and the loop's FLOP lower bound
@@ -50,9 +51,10 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
     parser.add_argument("--envs", nargs="+", default=["dc_motor", "point_maze/square21"])
     parser.add_argument("--configs", nargs="+", default=["medium", "paper"],
-                        choices=list(LOOP_STEPS), help="SAC settings of the loop section")
-    parser.add_argument("--agent", default="sac", choices=["sac", "td3"],
-                        help="the agent of the components and loop sections")
+                        choices=list(LOOP_STEPS), help="agent settings of the loop section")
+    parser.add_argument("--agent", default="sac",
+                        help="the agent of the components and loop sections (the baselines "
+                             "and peers are SAC's and time ours with SAC)")
     parser.add_argument("--runs", type=int, nargs="+", default=[1, 4, 16],
                         help="batch sizes (vmapped seeds) of the loop section")
     parser.add_argument("--desynchronise", action="store_true",
@@ -90,6 +92,9 @@ def table(rows: list[dict], columns: dict[str, str]) -> str:
 
 def main() -> None:
     args = parse_args()
+    if args.agent != "sac" and {"baselines", "peers"} & set(args.sections):
+        raise SystemExit("--agent other than sac times only the components and loop "
+                         "sections: the baselines and peers are SAC against SAC")
     if args.host_devices > 1:  # must precede the first jax import
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_"
                                    f"platform_device_count={args.host_devices}")

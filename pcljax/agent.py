@@ -16,6 +16,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from envs.base import GoalEnv
 from pcljax.config import AgentConfig, TrainConfig
@@ -27,17 +28,20 @@ register = AGENTS.register
 
 
 class Agent:
-    """Base class and interface. Subclasses implement every method below; all are pure
-    and jit-able, and `hp` is the traced values of the agent's config section."""
+    """Base class and interface. Subclasses implement `from_config`, `init`,
+    `deterministic_action`, `explore` and `update`; the exploration state defaults to
+    none. All are pure and jit-able, and `hp` is the traced values of the agent's config
+    section."""
 
     #: the registry name, which is also the config section (set by `register`)
     name: str = ""
-    #: loop iterations between redraws of the exploration state (None: at each update call)
+    #: steps of each env between redraws of the exploration state (None: at each update
+    #: call)
     redraw_every: int | None = None
 
     @classmethod
-    def from_config(cls, config: Any, env: GoalEnv, obs_size: int) -> Agent:
-        """The agent of its config section for `env` (observations of `obs_size`)."""
+    def from_config(cls, config: TrainConfig, env: GoalEnv) -> Agent:
+        """The agent of `config`'s section of its name, for `env`."""
         raise NotImplementedError
 
     def init(self, key: jax.Array, hp: dict) -> Any:
@@ -69,9 +73,9 @@ class Agent:
         raise NotImplementedError
 
 
-def make_agent(config: TrainConfig, env: GoalEnv, obs_size: int) -> Agent:
+def make_agent(config: TrainConfig, env: GoalEnv) -> Agent:
     """The agent `config.agent` names, built from its config section."""
-    return AGENTS.get(config.agent).from_config(agent_config(config), env, obs_size)
+    return AGENTS.get(config.agent).from_config(config, env)
 
 
 def agent_config(config: TrainConfig) -> AgentConfig:
@@ -115,13 +119,40 @@ def update_many(agent: Agent, state: Any, batches: dict, key: jax.Array,
     return state, jax.tree.map(jnp.mean, metrics)
 
 
+def in_turn(sequential: bool, runs: int) -> bool:
+    """Whether a batch of `runs` runs under the `sequential_updates` choice updates one run
+    after another: only for several runs (a map over a single run was slower than the
+    plain update)."""
+    return sequential and runs > 1
+
+
 def update_runs(agent: Agent, states: Any, batches: dict, keys: jax.Array, hp: dict,
                 sequential: bool) -> tuple[Any, dict]:
-    """`update_many` for every run (leading axis K): vmapped, or with `sequential` one
-    run after another."""
+    """`update_many` for every run (leading axis K): vmapped, or one run after another
+    (`in_turn(sequential, K)`)."""
     def one(args):
         return update_many(agent, *args)
 
-    if sequential:
+    if in_turn(sequential, keys.shape[0]):
         return jax.lax.map(one, (states, batches, keys, hp))
     return jax.vmap(lambda *args: one(args))(states, batches, keys, hp)
+
+
+# ------------------------------------------------------------------- optimisers
+#: Adam whose learning rate is a value of its state, set (traced) when it is made. Its
+#: other constants stay Python numbers: injected as arrays, b1 and b2 changed the bias
+#: correction's rounding
+ADAM = optax.inject_hyperparams(optax.adam, static_args=("b1", "b2", "eps", "eps_root"))
+
+
+def adam_init(params: Any, learning_rate: jax.Array) -> optax.OptState:
+    """An Adam state for `params` with its learning rate."""
+    return ADAM(learning_rate=learning_rate).init(params)
+
+
+def adam_step(grads: Any, opt_state: optax.OptState, params: Any) -> tuple[Any, optax.OptState]:
+    """One Adam step at the learning rate the state holds (the injected optimiser reads
+    it from the state; it is passed to `ADAM` only because making one needs a value)."""
+    step = ADAM(learning_rate=opt_state.hyperparams["learning_rate"])
+    updates, opt_state = step.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state

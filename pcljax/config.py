@@ -62,6 +62,27 @@ class AgentConfig:
     train_every: int = 8
     gradient_steps: int = 1
 
+    def check(self, name: str, capacity: int, require: Callable[[bool, str], None]) -> None:
+        """Refuse values that cannot run (`name`: the section; `capacity`: the replay's);
+        an agent's section extends this with its own values."""
+        require(len(self.hidden) > 0 and all(w > 0 for w in self.hidden),
+                f"{name}.hidden must be positive layer widths, got {list(self.hidden)}")
+        require(self.batch_size > 0, f"{name}.batch_size must be > 0, got {self.batch_size}")
+        require(self.learning_rate > 0,
+                f"{name}.learning_rate must be > 0, got {self.learning_rate}")
+        require(0 <= self.gamma < 1, f"{name}.gamma must be in [0, 1), got {self.gamma}")
+        require(0 < self.tau <= 1, f"{name}.tau must be in (0, 1], got {self.tau}")
+        require(self.warmup_steps >= 0,
+                f"{name}.warmup_steps must be >= 0, got {self.warmup_steps}")
+        require(self.warmup_action_repeat > 0,
+                f"{name}.warmup_action_repeat must be > 0, got {self.warmup_action_repeat}")
+        require(self.train_every > 0, f"{name}.train_every must be > 0, got {self.train_every}")
+        require(self.gradient_steps > 0,
+                f"{name}.gradient_steps must be > 0, got {self.gradient_steps}")
+        require(self.batch_size <= capacity,
+                f"{name}.batch_size ({self.batch_size}) is larger than replay.capacity "
+                f"({capacity})")
+
 
 @dataclass(frozen=True)
 class SACConfig(AgentConfig):
@@ -86,6 +107,18 @@ class SACConfig(AgentConfig):
     gsde_log_std_init: float = -3.0
     gsde_clip_mean: float = 2.0
 
+    def check(self, name: str, capacity: int, require: Callable[[bool, str], None]) -> None:
+        super().check(name, capacity, require)
+        require(self.init_temperature > 0,
+                f"{name}.init_temperature must be > 0, got {self.init_temperature}")
+        require(self.exploration in ("gaussian", "gsde"),
+                f"{name}.exploration must be gaussian or gsde, got {self.exploration!r}")
+        require(self.gsde_resample_every is None or self.gsde_resample_every >= 1,
+                f"{name}.gsde_resample_every must be >= 1 env step (unset: once per SAC "
+                f"update), got {self.gsde_resample_every}")
+        require(self.gsde_clip_mean >= 0, f"{name}.gsde_clip_mean must be >= 0 (0: no clip), "
+                f"got {self.gsde_clip_mean}")
+
 
 @dataclass(frozen=True)
 class TD3Config(AgentConfig):
@@ -100,12 +133,20 @@ class TD3Config(AgentConfig):
     #: critic updates per actor (and target network) update
     policy_delay: int = 2
 
+    def check(self, name: str, capacity: int, require: Callable[[bool, str], None]) -> None:
+        super().check(name, capacity, require)
+        for noise in ("action_noise", "target_noise", "target_noise_clip"):
+            value = getattr(self, noise)
+            require(value >= 0, f"{name}.{noise} must be >= 0, got {value}")
+        require(self.policy_delay >= 1,
+                f"{name}.policy_delay must be >= 1, got {self.policy_delay}")
+
 
 @dataclass(frozen=True)
 class ReplayConfig:
     #: transitions stored per run (over all its parallel envs)
     capacity: int = 1_000_000
-    #: fraction of each SAC batch relabelled with a future achieved goal (HER "future",
+    #: fraction of each agent minibatch relabelled with a future achieved goal (HER "future",
     #: k = 4). On by default: under sparse rewards and a held success rule SAC without
     #: it saw no reward in 150k DC-motor steps; set 0 for the paper's plain SAC
     her_ratio: float = traced(0.8)
@@ -201,10 +242,10 @@ class TrainConfig:
     #: env steps (per run) between checkpoints, taken at the first evaluation at or after
     #: each multiple; the end of a run, a stop request and a divergence checkpoint too
     checkpoint_every: int = 25_000
-    #: how the SAC updates of a batch of runs execute: "vmapped" (one batched program),
+    #: how the agent updates of a batch of runs execute: "vmapped" (one batched program),
     #: "sequential" (one run after another; for a single device) or "auto" (sequential
     #: on a single CPU device for large networks, where batched matmuls were slower;
-    #: see `trainer.sequential_sac_updates`)
+    #: see `agent.sequential_updates`)
     run_updates: str = "auto"
     #: the policy of coverage evaluations: "deterministic" (tanh of the mean; the paper's
     #: attempts) or "exploring" (the behaviour policy with its noise frozen at the
@@ -269,7 +310,8 @@ def get(config: Any, dotted: str) -> Any:
 
 def hyperparameters(config: TrainConfig) -> dict[str, dict[str, jnp.ndarray]]:
     """The traced hyperparameters as float32 scalars, grouped by section:
-    {"sac": {"learning_rate": ...}, "replay": {...}, "pcl": {...}, "mdn": {...}}."""
+    {"sac": {"learning_rate": ...}, "td3": {...}, "replay": {...}, "pcl": {...},
+    "mdn": {...}} (every agent's section, the one in use reads its own)."""
     groups: dict[str, dict[str, jnp.ndarray]] = {}
     for name in TRACED:
         *section, key = name.split(".")
@@ -517,28 +559,6 @@ def validate_vary(config: TrainConfig) -> None:
             raise ConfigError(f"vary: {name} has no effect without {needs}")
 
 
-def _validate_agent(name: str, agent: AgentConfig, capacity: int,
-                    require: Callable[[bool, str], None]) -> None:
-    """The checks every agent section must pass (`name`: the section)."""
-    require(len(agent.hidden) > 0 and all(w > 0 for w in agent.hidden),
-            f"{name}.hidden must be positive layer widths, got {list(agent.hidden)}")
-    require(agent.batch_size > 0, f"{name}.batch_size must be > 0, got {agent.batch_size}")
-    require(agent.learning_rate > 0,
-            f"{name}.learning_rate must be > 0, got {agent.learning_rate}")
-    require(0 <= agent.gamma < 1, f"{name}.gamma must be in [0, 1), got {agent.gamma}")
-    require(0 < agent.tau <= 1, f"{name}.tau must be in (0, 1], got {agent.tau}")
-    require(agent.warmup_steps >= 0,
-            f"{name}.warmup_steps must be >= 0, got {agent.warmup_steps}")
-    require(agent.warmup_action_repeat > 0,
-            f"{name}.warmup_action_repeat must be > 0, got {agent.warmup_action_repeat}")
-    require(agent.train_every > 0, f"{name}.train_every must be > 0, got {agent.train_every}")
-    require(agent.gradient_steps > 0,
-            f"{name}.gradient_steps must be > 0, got {agent.gradient_steps}")
-    require(agent.batch_size <= capacity,
-            f"{name}.batch_size ({agent.batch_size}) is larger than replay.capacity "
-            f"({capacity})")
-
-
 def validate(config: TrainConfig) -> TrainConfig:
     """Reject values that cannot run, with the field named; return the config. With
     `vary`, every combination is checked as the config its runs use."""
@@ -546,7 +566,7 @@ def validate(config: TrainConfig) -> TrainConfig:
         validate_vary(config)
         variants(config)  # each combination is checked as the config of its runs
         return config
-    sac, replay, pcl = config.sac, config.replay, config.pcl
+    replay, pcl = config.replay, config.pcl
     mdn = pcl.mdn
 
     def require(condition: bool, message: str) -> None:
@@ -565,21 +585,8 @@ def validate(config: TrainConfig) -> TrainConfig:
               if isinstance(getattr(config, f.name), AgentConfig)]
     require(config.agent in agents,
             f"agent must be one of {', '.join(agents)}, got {config.agent!r}")
-    for name in agents:
-        _validate_agent(name, getattr(config, name), replay.capacity, require)
-    require(sac.init_temperature > 0,
-            f"sac.init_temperature must be > 0, got {sac.init_temperature}")
-    require(sac.exploration in ("gaussian", "gsde"),
-            f"sac.exploration must be gaussian or gsde, got {sac.exploration!r}")
-    require(sac.gsde_resample_every is None or sac.gsde_resample_every >= 1,
-            f"sac.gsde_resample_every must be >= 1 env step (unset: once per SAC update), "
-            f"got {sac.gsde_resample_every}")
-    require(sac.gsde_clip_mean >= 0, f"sac.gsde_clip_mean must be >= 0 (0: no clip), "
-            f"got {sac.gsde_clip_mean}")
-    td3 = config.td3
-    for name in ("action_noise", "target_noise", "target_noise_clip"):
-        require(getattr(td3, name) >= 0, f"td3.{name} must be >= 0, got {getattr(td3, name)}")
-    require(td3.policy_delay >= 1, f"td3.policy_delay must be >= 1, got {td3.policy_delay}")
+    # only the agent in use: the other sections' values have no effect
+    getattr(config, config.agent).check(config.agent, replay.capacity, require)
     require(config.eval_policy in ("deterministic", "exploring"),
             f"eval_policy must be deterministic or exploring, got {config.eval_policy!r}")
     require(0 <= replay.her_ratio <= 1,

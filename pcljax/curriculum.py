@@ -40,7 +40,7 @@ register = CURRICULA.register
 
 def make_curriculum(config: TrainConfig, env: GoalEnv) -> Curriculum:
     """The curriculum `config.curriculum` names, for `env`."""
-    return CURRICULA.get(config.curriculum).from_config(env, config)
+    return CURRICULA.get(config.curriculum).from_config(config, env)
 
 
 class Curriculum:
@@ -53,7 +53,7 @@ class Curriculum:
         self.env = env
 
     @classmethod
-    def from_config(cls, env: GoalEnv, config: TrainConfig) -> Curriculum:
+    def from_config(cls, config: TrainConfig, env: GoalEnv) -> Curriculum:
         """The curriculum of `config` (its own section, if it has one) for `env`."""
         return cls(env)
 

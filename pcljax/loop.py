@@ -59,8 +59,7 @@ class Program:
                  evaluate: bool = True) -> Callable[[TrainState, dict], tuple]:
         """The compiled chunk of `iterations` iterations for this batch's shapes and
         device layout."""
-        shapes = jax.tree.map(lambda x: (np.shape(x), x.dtype, getattr(x, "sharding", None)),
-                              (state, hp))
+        shapes = jax.tree.map(lambda x: (np.shape(x), x.dtype, _layout(x)), (state, hp))
         key = (iterations, evaluate, jax.tree.structure(shapes), tuple(jax.tree.leaves(shapes)))
         if key not in self._compiled:
             self._compiled[key] = self._chunk.lower(state, hp, iterations, evaluate).compile()
@@ -85,8 +84,9 @@ def drive(program: Program, state: TrainState, hp: dict, sizes: Iterable[int], s
         if stop is not None and stop.is_set():
             break
         runs = int(jax.tree.leaves(hp)[0].shape[0])
+        chunk = program.compiled(state, hp, n, evaluate)  # compiled outside the timing
         t0 = time.perf_counter()
-        new_state, summary = program.compiled(state, hp, n, evaluate)(state, hp)
+        new_state, summary = chunk(state, hp)
         summary = jax.device_get(summary)
         seconds = time.perf_counter() - t0
         result = ChunkResult(step + n * num_envs, n, seconds, summary, state, new_state, runs)
@@ -102,3 +102,10 @@ def drive(program: Program, state: TrainState, hp: dict, sizes: Iterable[int], s
             state = shard_runs(take_runs(state, runs, keep), len(keep))
             hp = shard_runs(take_runs(hp, runs, keep), len(keep))
     return state, hp, step
+
+
+def _layout(leaf) -> jax.sharding.Sharding | None:
+    """How a leaf is spread over several devices; None on one device (host arrays and
+    single-device arrays both serve a chunk compiled for one device)."""
+    sharding = getattr(leaf, "sharding", None)
+    return sharding if sharding is not None and len(sharding.device_set) > 1 else None

@@ -126,7 +126,7 @@ class PCLCurriculum(Curriculum):
                            else config.box_half_width)
 
     @classmethod
-    def from_config(cls, env: GoalEnv, config: TrainConfig) -> PCLCurriculum:
+    def from_config(cls, config: TrainConfig, env: GoalEnv) -> PCLCurriculum:
         return cls(env, config.pcl)
 
     def init(self, key, hp):

@@ -38,7 +38,7 @@ class Registry:
 
     def get(self, name: str) -> type:
         """The class registered as `name`; ConfigError naming the choices otherwise."""
-        if name not in self.names():
-            raise ConfigError(f"unknown {self.kind} {name!r}; choose one of "
-                              f"{', '.join(self.names())}")
+        names = self.names()
+        if name not in names:
+            raise ConfigError(f"unknown {self.kind} {name!r}; choose one of {', '.join(names)}")
         return self.classes[name]

@@ -14,17 +14,25 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeRemainingColumn,
+)
 
 from pcljax import io
 from pcljax import replay as rb
 from pcljax.config import TrainConfig
-from pcljax.loop import ChunkResult, Program, drive
+from pcljax.loop import Callback, ChunkResult, Program, drive
 from pcljax.runs import run_keys, run_table, shard_runs, stack_hyperparameters
 from pcljax.summary import divergence, metrics_record
 from pcljax.trainer import Trainer, make_train
@@ -127,7 +135,7 @@ def resume(out: str | Path, console: Console | None = None, progress: bool = Tru
     return _drive(config, out, make_train(config), step, console, progress, tensorboard)
 
 
-def restore(trainer: Trainer, out: Path, step: int | None = None):
+def restore(trainer: Trainer, out: Path, step: int | None = None) -> tuple[Any, int]:
     """(state, env step) of run folder `out`'s newest (or given) checkpoint, restored into
     the structure `trainer.init` gives its config (host arrays, not yet sharded)."""
     config = trainer.config
@@ -154,20 +162,22 @@ def _drive(config: TrainConfig, out: Path, trainer: Trainer, resume_step: int | 
 
 class FolderLog:
     """The callbacks of a run folder's loop (`loop.drive`), in order: refuse a diverged
-    chunk (checkpointing the state before it), log its record (metrics file,
-    TensorBoard, progress bar, console) and checkpoint when one is due."""
+    chunk (checkpointing the state before it), write its record to the metrics file,
+    to TensorBoard (if on), show it (progress bar and console) and checkpoint when one
+    is due."""
 
     def __init__(self, config: TrainConfig, out: Path, records: list[dict], stale: int,
-                 saved_step: int | None, board: TensorBoard | None, bar: Progress, task,
-                 stop: threading.Event):
+                 saved_step: int | None, board: TensorBoard | None, bar: Progress,
+                 task: TaskID, stop: threading.Event):
         self.config, self.out, self.records, self.stop = config, out, records, stop
         self.stale, self.saved_step = stale, saved_step
         self.resume_step = saved_step
         self.board, self.bar, self.task = board, bar, task
         self.train_seconds = 0.0
 
-    def callbacks(self) -> list:
-        return [self.refuse_divergence, self.log, self.checkpoint]
+    def callbacks(self) -> list[Callback]:
+        board = [self.tensorboard] if self.board is not None else []
+        return [self.refuse_divergence, self.write_record, *board, self.show, self.checkpoint]
 
     def refuse_divergence(self, chunk: ChunkResult) -> None:
         diverged = divergence(chunk.summary)
@@ -179,20 +189,23 @@ class FolderLog:
         raise DivergedError(f"non-finite {diverged}; stopped. The last good state (env step "
                             f"{step}) is checkpointed in {self.out}")
 
-    def log(self, chunk: ChunkResult) -> None:
-        config = self.config
+    def write_record(self, chunk: ChunkResult) -> None:
         self.train_seconds += chunk.seconds
         record = metrics_record(chunk.summary, chunk.step, chunk.seconds,
-                                chunk.iterations * config.num_envs * chunk.runs)
+                                chunk.iterations * self.config.num_envs * chunk.runs)
         self.records.append(record)
         if self.stale:  # a resumed run replaces the records past its checkpoint now
             io.keep_metrics_until(self.out, self.resume_step)
             self.stale = 0
         io.append_metrics(self.out, record)
-        if self.board is not None:
-            self.board.log(record)
+
+    def tensorboard(self, chunk: ChunkResult) -> None:
+        self.board.log(self.records[-1])
+
+    def show(self, chunk: ChunkResult) -> None:
+        record = self.records[-1]
         coverage = " ".join(f"{c:.2f}" for c in record["coverage"])
-        self.bar.update(self.task, completed=min(chunk.step, config.steps),
+        self.bar.update(self.task, completed=min(chunk.step, self.config.steps),
                         rate=f"{record['env_steps_per_s']:.0f}", coverage=coverage)
         self.bar.console.print(
             f"step {chunk.step:>8}  coverage [{coverage}]  train success "

@@ -63,6 +63,11 @@ def trial_batch(configs: list[TrainConfig]) -> tuple[jax.Array, dict]:
     return keys, batch_hyperparameters(configs, first.seeds)
 
 
+def trial_runs(trials: list[int], seeds: int) -> np.ndarray:
+    """The run indices of the given trials (positions in a `trial_batch`)."""
+    return np.array([t * seeds + s for t in trials for s in range(seeds)], int)
+
+
 def take_runs(tree: Any, runs: int, keep: np.ndarray) -> Any:
     """The runs `keep` of a pytree whose leaves lead with the run axis."""
     return jax.tree.map(lambda x: x[keep] if getattr(x, "ndim", 0) and x.shape[0] == runs

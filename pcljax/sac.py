@@ -20,27 +20,10 @@ import jax.numpy as jnp
 import optax
 
 from envs.base import GoalEnv
-from pcljax.agent import Agent, register
-from pcljax.config import SACConfig
+from pcljax.agent import Agent, adam_init, adam_step, agent_config, register
+from pcljax.config import TrainConfig
 from pcljax.exploration import make_policy
 from pcljax.networks import TwinCritic
-
-#: Adam whose learning rate is a value of its state, set (traced) when it is made. Its
-#: other constants stay Python numbers: injected as arrays, b1 and b2 changed the bias
-#: correction's rounding
-ADAM = optax.inject_hyperparams(optax.adam, static_args=("b1", "b2", "eps", "eps_root"))
-
-
-def adam_init(params: Any, learning_rate: jax.Array) -> optax.OptState:
-    """An Adam state for `params` with its learning rate."""
-    return ADAM(learning_rate=learning_rate).init(params)
-
-
-def adam_step(grads: Any, opt_state: optax.OptState, params: Any) -> tuple[Any, optax.OptState]:
-    """One Adam step at the learning rate the state holds."""
-    step = ADAM(learning_rate=opt_state.hyperparams["learning_rate"])
-    updates, opt_state = step.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state
 
 
 class SACState(NamedTuple):
@@ -75,6 +58,7 @@ class SAC(Agent):
         exploration: str = "gaussian",
         gsde_log_std_init: float = -3.0,
         gsde_clip_mean: float = 2.0,
+        redraw_every: int | None = None,
     ):
         self.input_size = obs_size + goal_size
         self.action_size = action_size
@@ -84,16 +68,17 @@ class SAC(Agent):
         self.critic = TwinCritic(tuple(hidden))
         self.learn_temperature = learn_temperature
         self.target_entropy = -float(action_size) if target_entropy is None else target_entropy
+        #: gSDE: steps of each env between redraws of the exploration matrices
+        self.redraw_every = redraw_every
 
     @classmethod
-    def from_config(cls, config: SACConfig, env: GoalEnv, obs_size: int) -> SAC:
-        target_entropy = (env.suggested_target_entropy() if config.target_entropy is None
-                          else config.target_entropy)
-        agent = cls(obs_size, env.goal_size, env.action_size, config.hidden,
-                    config.learn_temperature, target_entropy, config.exploration,
-                    config.gsde_log_std_init, config.gsde_clip_mean)
-        agent.redraw_every = config.gsde_resample_every
-        return agent
+    def from_config(cls, config: TrainConfig, env: GoalEnv) -> SAC:
+        sac = agent_config(config)
+        target_entropy = (env.suggested_target_entropy() if sac.target_entropy is None
+                          else sac.target_entropy)
+        return cls(int(env.observation_size), env.goal_size, env.action_size, sac.hidden,
+                   sac.learn_temperature, target_entropy, sac.exploration,
+                   sac.gsde_log_std_init, sac.gsde_clip_mean, sac.gsde_resample_every)
 
     # ------------------------------------------------------------------ init / act
     def init(self, key: jax.Array, hp: dict) -> SACState:

@@ -16,6 +16,7 @@ its heartbeat is `STALE_SECONDS` old.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -35,7 +36,7 @@ from pcljax.config import (
     validate,
 )
 from pcljax.loop import ChunkResult, Program, drive
-from pcljax.runs import shard_runs, trial_batch
+from pcljax.runs import shard_runs, trial_batch, trial_runs
 from pcljax.summary import divergence
 from pcljax.trainer import make_train
 
@@ -77,7 +78,8 @@ class Param:
         return trial.suggest_float(self.name, self.low, self.high, log=self.log)
 
 
-#: the paper's appendix "Hyperparameter Bounds"
+#: the paper's appendix "Hyperparameter Bounds" (its SAC rows as "agent.": the section
+#: of the agent in use)
 PAPER_SPACE = (
     Param("pcl.mdn.train_every", 2, 10, integer=True),
     Param("pcl.mdn.num_mixtures", 6, 12, integer=True),
@@ -93,10 +95,10 @@ PAPER_SPACE = (
     Param("pcl.q_lower", 0.01, 0.6),
     Param("pcl.q_upper", 0.61, 1.0),
     Param("pcl.mdn.batch_size", 128, 1024, integer=True),
-    Param("sac.train_every", 6, 16, integer=True),
-    Param("sac.batch_size", 700, 1000, integer=True),
-    Param("sac.hidden", 100, 800, layers=(3, 4)),
-    Param("sac.learning_rate", 4e-6, 1e-3, log=True),
+    Param("agent.train_every", 6, 16, integer=True),
+    Param("agent.batch_size", 700, 1000, integer=True),
+    Param("agent.hidden", 100, 800, layers=(3, 4)),
+    Param("agent.learning_rate", 4e-6, 1e-3, log=True),
 )
 #: "paper": the whole table; "traced": only its traced values, so that every trial of a
 #: batch shares one compiled program (shapes stay those of the base config)
@@ -104,10 +106,13 @@ SPACES = ("paper", "traced")
 
 
 def search_space(config: TrainConfig, space: str = "paper") -> list[Param]:
-    """The parameters of `space` that act under the base `config`."""
+    """The parameters of `space` that act under the base `config` ("agent." names: the
+    section of the agent in use)."""
     if space not in SPACES:
         raise ConfigError(f"unknown search space {space!r}; choose from {', '.join(SPACES)}")
-    return [p for p in PAPER_SPACE if p.acts_in(config) and (space == "paper" or p.traced)]
+    params = [dataclasses.replace(p, name=p.name.replace("agent.", f"{config.agent}.", 1))
+              for p in PAPER_SPACE]
+    return [p for p in params if p.acts_in(config) and (space == "paper" or p.traced)]
 
 
 def trial_config(base: TrainConfig, values: dict) -> TrainConfig:
@@ -308,7 +313,7 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
             return None
         keep_rows = [r for r in range(len(alive)) if r not in leaving]
         alive[:] = [alive[r] for r in keep_rows]
-        return np.array([r * seeds + s for r in keep_rows for s in range(seeds)], int)
+        return trial_runs(keep_rows, seeds)
 
     sizes = program.trainer.chunk_sizes()
     _, _, step = drive(program, state, hp, sizes, 0, [judge], stop)
@@ -325,7 +330,8 @@ def check_base(base: TrainConfig, trials: int, batch: int, space: str) -> None:
         raise ConfigError("a sweep chooses the hyperparameters itself: drop vary")
     if trials < 1 or batch < 1:
         raise ConfigError(f"trials and batch must be >= 1, got {trials} and {batch}")
-    search_space(base, space)
+    if not search_space(base, space):
+        raise ConfigError(f"the {space} space has nothing that acts in this config")
 
 
 def sweep(base: TrainConfig, study, trials: int, batch: int = 4, space: str = "paper",

@@ -26,10 +26,9 @@ import jax.numpy as jnp
 import optax
 
 from envs.base import GoalEnv
-from pcljax.agent import Agent, register
-from pcljax.config import TD3Config
+from pcljax.agent import Agent, adam_init, adam_step, agent_config, register
+from pcljax.config import TrainConfig
 from pcljax.networks import MLP, TwinCritic
-from pcljax.sac import adam_init, adam_step
 
 
 class DeterministicActor(nn.Module):
@@ -66,9 +65,10 @@ class TD3(Agent):
         self.policy_delay = policy_delay
 
     @classmethod
-    def from_config(cls, config: TD3Config, env: GoalEnv, obs_size: int) -> TD3:
-        return cls(obs_size, env.goal_size, env.action_size, config.hidden,
-                   config.policy_delay)
+    def from_config(cls, config: TrainConfig, env: GoalEnv) -> TD3:
+        td3 = agent_config(config)
+        return cls(int(env.observation_size), env.goal_size, env.action_size, td3.hidden,
+                   td3.policy_delay)
 
     def init(self, key: jax.Array, hp: dict) -> TD3State:
         actor_key, critic_key = jax.random.split(key)
@@ -125,29 +125,30 @@ class TD3(Agent):
     def update(self, state: TD3State, batch: dict, key: jax.Array,
                hp: dict) -> tuple[TD3State, dict]:
         """A critic step; on every `policy_delay`-th update also an actor step (on the
-        new critic) and the Polyak targets. The actor loss is reported at every update."""
+        new critic) and the Polyak targets. The actor loss (on the new critic) is
+        reported at every update; its gradient is taken only when the actor moves."""
         (_, info), critic_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(
             state.critic_params, state, batch, key, hp)
         critic_params, critic_opt = adam_step(critic_grads, state.critic_opt,
                                               state.critic_params)
-        actor_loss, actor_grads = jax.value_and_grad(self.actor_loss)(
-            state.actor_params, critic_params, batch["x"])
         delayed = (state.updates + 1) % self.policy_delay == 0
 
         def delayed_step(_):
-            actor_params, actor_opt = adam_step(actor_grads, state.actor_opt,
-                                                state.actor_params)
-            return (actor_params, actor_opt,
+            loss, grads = jax.value_and_grad(self.actor_loss)(
+                state.actor_params, critic_params, batch["x"])
+            actor_params, actor_opt = adam_step(grads, state.actor_opt, state.actor_params)
+            return (loss, actor_params, actor_opt,
                     optax.incremental_update(actor_params, state.target_actor_params,
                                              hp["tau"]),
                     optax.incremental_update(critic_params, state.target_critic_params,
                                              hp["tau"]))
 
         def wait(_):
-            return (state.actor_params, state.actor_opt, state.target_actor_params,
+            loss = self.actor_loss(state.actor_params, critic_params, batch["x"])
+            return (loss, state.actor_params, state.actor_opt, state.target_actor_params,
                     state.target_critic_params)
 
-        actor_params, actor_opt, target_actor, target_critic = jax.lax.cond(
+        actor_loss, actor_params, actor_opt, target_actor, target_critic = jax.lax.cond(
             delayed, delayed_step, wait, None)
         new_state = TD3State(actor_params, target_actor, critic_params, target_critic,
                              actor_opt, critic_opt, state.updates + 1)

@@ -9,7 +9,7 @@ curriculum's model, pick new goals, evaluate coverage — all inside one `lax.sc
     state, metrics = trainer.chunk(state, hp, iterations) # `iterations` loop steps, then eval
     state, metrics = trainer.train(keys, hp)              # the whole run, one scan
 
-Per-run work is `jax.vmap`-ed inside; work that is rare — episode boundaries, SAC and
+Per-run work is `jax.vmap`-ed inside; work that is rare — episode boundaries, agent and
 model updates on their schedules — sits under a `lax.cond` whose predicate is reduced
 over the run axis, so it is a real branch (not a select) even with many runs in one
 program. Inside a boundary, resets and the costly part of goal proposals run only for
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import envs
 from envs.base import State
 from pcljax import replay as rb
-from pcljax.agent import agent_config, make_agent, sequential_updates, update_runs
+from pcljax.agent import agent_config, in_turn, make_agent, sequential_updates, update_runs
 from pcljax.config import ConfigError, TrainConfig, variants
 from pcljax.curriculum import make_curriculum
 from pcljax.evaluate import make_evaluate
@@ -110,7 +110,7 @@ class Trainer:
         self.obs_size = int(env.observation_size)
         #: the agent's config section: its settings, and its group of `hp`
         self.settings, self.agent_group = settings, config.agent
-        self.agent = make_agent(config, env, self.obs_size)
+        self.agent = make_agent(config, env)
         self.curriculum = make_curriculum(config, env)
         self.train_period, self.updates_per_call = schedule(
             settings.train_every, E, f"{config.agent}.train_every")
@@ -182,9 +182,9 @@ class Trainer:
         return jax.vmap(one)(jax.random.split(key, self.updates_per_call))
 
     def updates_sequentially(self, runs: int) -> bool:
-        """Whether a batch of `runs` runs updates the agent one run after another (only
-        for several runs: a map over a single run was slower than the plain update)."""
-        return self.sequential_updates and runs > 1
+        """Whether a batch of `runs` runs updates the agent one run after another
+        (`agent.in_turn`)."""
+        return in_turn(self.sequential_updates, runs)
 
     def update_agents(self, runs: RunState, key: jax.Array, hp: dict) -> tuple[Any, dict]:
         """One call's agent updates of every run (`key`: one per run): minibatches drawn
@@ -193,7 +193,7 @@ class Trainer:
         batch_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(key), 1, 0)
         batches = jax.vmap(self.agent_batches)(runs.replay, batch_keys, hp)
         return update_runs(self.agent, runs.agent, batches, update_keys,
-                           hp[self.agent_group], self.updates_sequentially(key.shape[0]))
+                           hp[self.agent_group], self.sequential_updates)
 
     def _learn_curriculum(self, run: RunState, key: jax.Array, hp: dict):
         def one(cur, key):

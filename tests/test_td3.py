@@ -142,3 +142,16 @@ def test_td3_trains_in_the_loop_and_varies_its_noise(tiny_overrides):
     for name in ("critic_loss", "actor_loss", "q_mean"):
         assert np.all(np.isfinite(metrics[name])), name
     assert "temperature" not in metrics
+
+
+def test_only_the_agent_in_use_is_checked_and_searched():
+    """An unused agent's section neither refuses a config nor enters a sweep's space."""
+    from pcljax import sweep
+    from pcljax.config import ConfigError
+
+    small = ["replay.capacity=200", "sac.batch_size=32", "pcl.mdn.batch_size=32"]
+    resolve(overrides=small)  # td3.batch_size (256) exceeds the replay, but TD3 is unused
+    with pytest.raises(ConfigError, match="td3.batch_size"):
+        resolve(overrides=small, agent="td3")
+    names = [p.name for p in sweep.search_space(resolve(agent="td3"))]
+    assert names == ["td3.train_every", "td3.batch_size", "td3.hidden", "td3.learning_rate"]
