@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from pcljax.config import resolve
 from pcljax.loop import ChunkResult, Program, drive
 from pcljax.runs import run_keys, shard_runs, stack_hyperparameters
-from pcljax.trainer import make_train
+from pcljax.trainer import Trainer, make_train
 
 #: SAC settings compared across libraries: (hidden layers, batch size, env steps per update)
 SAC_SETTINGS = {
@@ -214,7 +214,7 @@ class LoopProgram(NamedTuple):
     compile_s: float
 
     @property
-    def trainer(self):
+    def trainer(self) -> Trainer:
         return self.program.trainer
 
     def step(self, state):

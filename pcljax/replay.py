@@ -17,6 +17,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from envs.base import GoalEnv
+
 
 class ReplayState(NamedTuple):
     obs: jax.Array  # [T, E, O]
@@ -157,7 +159,7 @@ def previous_index(state: ReplayState, index: Sample, lag: int) -> tuple[Sample,
     return earlier, valid
 
 
-def her_batch(state: ReplayState, env, key: jax.Array, batch_size: int,
+def her_batch(state: ReplayState, env: GoalEnv, key: jax.Array, batch_size: int,
               her_ratio: jax.Array, relabel: bool = True) -> dict:
     """A goal-conditioned agent minibatch: x = obs ++ goal, action, reward, next_x,
     terminal. With `relabel` (HER "future"), a `her_ratio` share of it gets a future

@@ -262,7 +262,8 @@ class Trainer:
         return run._replace(env_state=next_state, replay=replay,
                             episode_return=episode_return, warmup_action=held)
 
-    def episode_boundaries(self, runs: RunState, keys: jax.Array, hp: dict):
+    def episode_boundaries(self, runs: RunState, keys: jax.Array,
+                           hp: dict) -> tuple[RunState, dict]:
         """For every run: record the outcomes of finished episodes, reset those envs and
         pick their new goals. Resets and the costly part of each proposal run only for
         the envs whose episode ended (`sparse.map_marked` over all runs' envs)."""
@@ -301,7 +302,7 @@ class Trainer:
         )
         return runs, episode
 
-    def iteration(self, state: TrainState, hp: dict):
+    def iteration(self, state: TrainState, hp: dict) -> tuple[TrainState, dict]:
         """One loop iteration of every run: act and step every env, then the episode
         boundaries, agent updates and model updates that are due."""
         runs, env_steps = state
@@ -362,7 +363,8 @@ class Trainer:
         return jax.lax.cond(predicate, fn, skip, runs)
 
     # -------------------------------------------------------------------- chunks
-    def chunk(self, state: TrainState, hp: dict, iterations: int, evaluate: bool = True):
+    def chunk(self, state: TrainState, hp: dict, iterations: int,
+              evaluate: bool = True) -> tuple[TrainState, dict]:
         """`iterations` loop iterations, then (unless `evaluate` is False, which the
         benchmarks use to time the loop alone) a coverage evaluation; returns summaries
         (coverage NaN when not evaluated)."""
@@ -392,7 +394,7 @@ class Trainer:
         full, rest = divmod(total, self.iterations_per_eval)
         return [self.iterations_per_eval] * full + ([rest] if rest else [])
 
-    def train(self, keys: jax.Array, hp: dict):
+    def train(self, keys: jax.Array, hp: dict) -> tuple[TrainState, dict]:
         """The whole run as one pure function (chunks of equal size, scanned)."""
         sizes = self.chunk_sizes()
         if len(set(sizes)) != 1:
