@@ -16,7 +16,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from envs.base import GoalEnv
 from pcljax.config import AgentConfig, TrainConfig
@@ -136,23 +135,3 @@ def update_runs(agent: Agent, states: Any, batches: dict, keys: jax.Array, hp: d
     if in_turn(sequential, keys.shape[0]):
         return jax.lax.map(one, (states, batches, keys, hp))
     return jax.vmap(lambda *args: one(args))(states, batches, keys, hp)
-
-
-# ------------------------------------------------------------------- optimisers
-#: Adam whose learning rate is a value of its state, set (traced) when it is made. Its
-#: other constants stay Python numbers: injected as arrays, b1 and b2 changed the bias
-#: correction's rounding
-ADAM = optax.inject_hyperparams(optax.adam, static_args=("b1", "b2", "eps", "eps_root"))
-
-
-def adam_init(params: Any, learning_rate: jax.Array) -> optax.OptState:
-    """An Adam state for `params` with its learning rate."""
-    return ADAM(learning_rate=learning_rate).init(params)
-
-
-def adam_step(grads: Any, opt_state: optax.OptState, params: Any) -> tuple[Any, optax.OptState]:
-    """One Adam step at the learning rate the state holds (the injected optimiser reads
-    it from the state; it is passed to `ADAM` only because making one needs a value)."""
-    step = ADAM(learning_rate=opt_state.hyperparams["learning_rate"])
-    updates, opt_state = step.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state

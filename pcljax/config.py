@@ -38,7 +38,7 @@ class Condition(NamedTuple):
 def traced(default: float, when: Condition | None = None) -> Any:
     """A numeric hyperparameter that enters the compiled program as a traced value (so
     runs that differ in it share one program: `vary`, sweeps); `when`: the static
-    setting it needs to act, beyond its section's `WHEN`."""
+    setting it needs to act, beyond its section's (`_section_condition`)."""
     return field(default=default, metadata={"traced": True, "when": when})
 
 
@@ -88,7 +88,6 @@ class AgentConfig:
 class SACConfig(AgentConfig):
     """Soft actor-critic (`pcljax.sac`), the default agent."""
 
-    WHEN: ClassVar[Condition] = Condition(lambda c: c.agent == "sac", "agent sac")
     #: 0.1 rather than 1: with ~10^4 updates in a 150k-step run, a temperature starting
     #: at 1 is still too high to let the policy become precise when the run ends
     init_temperature: float = traced(0.1)
@@ -124,7 +123,6 @@ class SACConfig(AgentConfig):
 class TD3Config(AgentConfig):
     """Twin delayed DDPG (Fujimoto et al. 2018; `pcljax.td3`)."""
 
-    WHEN: ClassVar[Condition] = Condition(lambda c: c.agent == "td3", "agent td3")
     #: std of the Gaussian noise added to the behaviour actions
     action_noise: float = traced(0.1)
     #: target policy smoothing: std of the noise on the target action, and its clip
@@ -272,14 +270,23 @@ def _field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
+def _section_condition(name: str, section: type) -> Condition | None:
+    """When the values of section `name` act: an agent's section while that agent is
+    in use, another section while its `WHEN` holds (always, without one)."""
+    if issubclass(section, AgentConfig):
+        return Condition(lambda c: c.agent == name, f"agent {name}")
+    return getattr(section, "WHEN", None)
+
+
 def _fields(cls: type, prefix: str = "",
             conditions: tuple[Condition, ...] = ()) -> Iterator[tuple[str, Any, tuple]]:
     """(dotted name, field, the conditions under which it acts) of every value field of
     a config class, sections walked depth first."""
+    types_ = _field_types(cls)
     for f in dataclasses.fields(cls):
-        annotation = _field_types(cls)[f.name]
+        annotation = types_[f.name]
         if dataclasses.is_dataclass(annotation):
-            when = getattr(annotation, "WHEN", None)
+            when = _section_condition(f.name, annotation)
             yield from _fields(annotation, f"{prefix}{f.name}.",
                                conditions + ((when,) if when else ()))
         else:

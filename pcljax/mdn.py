@@ -34,6 +34,8 @@ import jax.numpy as jnp
 import optax
 from jax.scipy.special import log_ndtr, logsumexp
 
+from pcljax.optim import injected_step
+
 ACTIVATIONS = {"relu": nn.relu, "tanh": jnp.tanh, "gelu": nn.gelu}
 LOG_2PI = jnp.log(2.0 * jnp.pi)
 
@@ -188,7 +190,6 @@ class MDNModel:
         learning rate its state holds."""
         grads, (batch_stats, metrics) = jax.grad(self.loss, has_aux=True)(
             state.params, state.batch_stats, batch, key, hp)
-        step = self.optimizer(learning_rate=state.opt_state.hyperparams["learning_rate"])
-        updates, opt_state = step.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
+        params, opt_state = injected_step(self.optimizer, grads, state.opt_state,
+                                          state.params)
         return MDNState(params, batch_stats, opt_state, state.updates + 1), metrics

@@ -20,10 +20,11 @@ import jax.numpy as jnp
 import optax
 
 from envs.base import GoalEnv
-from pcljax.agent import Agent, adam_init, adam_step, agent_config, register
+from pcljax.agent import Agent, agent_config, register
 from pcljax.config import TrainConfig
 from pcljax.exploration import make_policy
 from pcljax.networks import TwinCritic
+from pcljax.optim import adam_init, adam_step
 
 
 class SACState(NamedTuple):

@@ -291,7 +291,7 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
         coverage = np.asarray(summary["coverage"]).reshape(len(alive), seeds)
         leaving = []
         for row, i in enumerate(alive):
-            own = slice(row * seeds, (row + 1) * seeds)
+            own = trial_runs([row], seeds)
             bad = divergence({"first_nonfinite": {
                 name: np.atleast_1d(v)[own]
                 for name, v in summary["first_nonfinite"].items()}})

@@ -26,9 +26,10 @@ import jax.numpy as jnp
 import optax
 
 from envs.base import GoalEnv
-from pcljax.agent import Agent, adam_init, adam_step, agent_config, register
+from pcljax.agent import Agent, agent_config, register
 from pcljax.config import TrainConfig
 from pcljax.networks import MLP, TwinCritic
+from pcljax.optim import adam_init, adam_step
 
 
 class DeterministicActor(nn.Module):

@@ -108,8 +108,8 @@ class Trainer:
                 f"({env.episode_length} steps) per env"
             )
         self.obs_size = int(env.observation_size)
-        #: the agent's config section: its settings, and its group of `hp`
-        self.settings, self.agent_group = settings, config.agent
+        #: the agent's config section; `agent.name` names it, and its group of `hp`
+        self.settings = settings
         self.agent = make_agent(config, env)
         self.curriculum = make_curriculum(config, env)
         self.train_period, self.updates_per_call = schedule(
@@ -167,8 +167,7 @@ class Trainer:
                          hp: dict) -> Any:
         def per_env(cur, inputs):
             done, succeeded = inputs
-            updated = self.curriculum.update(cur, succeeded, hp)
-            return jax.tree.map(lambda a, b: jnp.where(done, a, b), updated, cur), None
+            return where_tree(done, self.curriculum.update(cur, succeeded, hp), cur), None
 
         return jax.lax.scan(per_env, curriculum, (mask, success))[0]
 
@@ -193,7 +192,7 @@ class Trainer:
         batch_keys, update_keys = jnp.moveaxis(jax.vmap(jax.random.split)(key), 1, 0)
         batches = jax.vmap(self.agent_batches)(runs.replay, batch_keys, hp)
         return update_runs(self.agent, runs.agent, batches, update_keys,
-                           hp[self.agent_group], self.sequential_updates)
+                           hp[self.agent.name], self.sequential_updates)
 
     def _learn_curriculum(self, run: RunState, key: jax.Array, hp: dict):
         def one(cur, key):
@@ -210,7 +209,7 @@ class Trainer:
         # folded in rather than split off, so the other streams stay those of earlier
         # versions (a Gaussian policy's runs are reproduced exactly)
         noise_key = jax.random.fold_in(key, 1)
-        agent_state = self.agent.init(agent_key, hp[self.agent_group])
+        agent_state = self.agent.init(agent_key, hp[self.agent.name])
         curriculum = self.curriculum.init(cur_key, hp)
         env_state = jax.vmap(self.env.reset)(jax.random.split(reset_key, E))
         goal_keys = jax.random.split(goal_key, E)
@@ -222,7 +221,7 @@ class Trainer:
         replay = rb.init(self.capacity_per_env, E, self.obs_size, self.env.action_size,
                          self.env.goal_size)
         exploration = self.agent.init_exploration(noise_key, agent_state.actor_params, E,
-                                                  hp[self.agent_group])
+                                                  hp[self.agent.name])
         return RunState(env_state, agent_state, replay, curriculum, key, jnp.zeros(E),
                         jnp.zeros((E, self.env.action_size)), exploration, goal_diagnostics)
 
@@ -339,7 +338,7 @@ class Trainer:
         runs = runs._replace(exploration=jax.lax.cond(redraw_now, redraw, lambda e: e,
                                                       runs.exploration))
         runs, agent_metrics = self._maybe(train_now, train, runs)
-        group = self.agent_group
+        group = self.agent.name
         metrics = {"episode": episode, group: agent_metrics, "env_steps": env_steps,
                    "ran": {group: train_now}}
         if self.learn_period is not None:
@@ -379,8 +378,8 @@ class Trainer:
             success = jax.vmap(self.evaluate)(policy, keys[:, 1])
         else:
             success = jnp.full((keys.shape[0], 1), jnp.nan)
-        summary = summarise(trace, success, (self.agent_group, "model"))
-        checked = {self.agent_group: runs.agent, "model": runs.curriculum,
+        summary = summarise(trace, success, (self.agent.name, "model"))
+        checked = {self.agent.name: runs.agent, "model": runs.curriculum,
                    "env": (runs.env_state.obs, runs.env_state.reward), "replay": runs.replay}
         for group, tree in checked.items():
             if jax.tree.leaves(tree):
