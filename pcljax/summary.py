@@ -22,9 +22,11 @@ def all_finite(tree: Any) -> jax.Array:
 
 
 def summarise(trace: dict, success: jax.Array, groups: tuple[str, ...]) -> dict:
-    """Per-run summaries of a chunk's per-iteration trace: arrays with leading axis K.
-    `groups`: the trace's groups of update metrics, in the order they are reported
-    (the agent's, then the curriculum model's where it has one)."""
+    """Per-run summaries of a chunk's trace: arrays with leading axis K. The trace has
+    the episode records of every iteration ("episode", [I, K, E, ...]) and, per group
+    of update metrics, every scheduled call's metrics (NaN where it did not run), env
+    step and whether it ran ("calls"). `groups`: those groups, in the order they are
+    reported (the agent's, then the curriculum model's where it has one)."""
     episode = trace["episode"]
     done = episode["done"].astype(jnp.float32)  # [I, K, E]
     episodes = jnp.sum(done, axis=(0, 2))
@@ -39,10 +41,13 @@ def summarise(trace: dict, success: jax.Array, groups: tuple[str, ...]) -> dict:
     summary["first_nonfinite"] = {}
     never = jnp.iinfo(jnp.int32).max
     for group in groups:
-        for name, values in trace.get(group, {}).items():
+        calls = trace["calls"].get(group)  # one entry per scheduled call
+        if calls is None:
+            continue
+        for name, values in calls["metrics"].items():
             summary[name] = jnp.nanmean(values, axis=0)
-            bad = trace["ran"][group][:, None] & ~jnp.isfinite(values)  # [I, K]
-            first = jnp.min(jnp.where(bad, trace["env_steps"][:, None], never), axis=0)
+            bad = calls["ran"][:, None] & ~jnp.isfinite(values)  # [C, K]
+            first = jnp.min(jnp.where(bad, calls["env_steps"][:, None], never), axis=0)
             summary["first_nonfinite"][f"{group} {name}"] = jnp.where(first == never, 0, first)
     for name, values in episode["curriculum"].items():
         counted = (done > 0) & jnp.isfinite(values)

@@ -12,15 +12,19 @@ curriculum's model, pick new goals, evaluate coverage — all inside one `lax.sc
 Per-run work is `jax.vmap`-ed inside; work that is rare — episode boundaries, agent and
 model updates on their schedules — sits under a `lax.cond` whose predicate is reduced
 over the run axis, so it is a real branch (not a select) even with many runs in one
-program. Inside a boundary, resets and the costly part of goal proposals run only for
-the (run, env) pairs whose episode ended (`sparse.map_marked`), since a per-env cond
-under `vmap` would compute them for every env of every run. One loop iteration
+program. Updates on a schedule sit at the ends of aligned blocks of iterations
+(`block_levels`): a cond per call, not one per iteration, since XLA copies the state a
+cond may change each time the cond runs, taken or not. Inside a boundary, resets and
+the costly part of goal proposals run only for the (run, env) pairs whose episode
+ended (`sparse.map_marked`), since a per-env cond under `vmap` would compute them for
+every env of every run. One loop iteration
 advances every parallel env of every run by one step; step counts in the config are
 env steps per run (over its envs).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -301,9 +305,92 @@ class Trainer:
         )
         return runs, episode
 
+    # ------------------------------------------------------------------ updates
+    def update_periods(self) -> dict[str, int]:
+        """Loop iterations between the calls of each scheduled update, by its metrics
+        group: the agent's, and the curriculum model's where it has one."""
+        periods = {self.agent.name: self.train_period}
+        if self.learn_period is not None:
+            periods["model"] = self.learn_period
+        return periods
+
+    def block_levels(self) -> tuple[tuple[int, tuple[str, ...]], ...]:
+        """The nesting of one aligned block of iterations, outermost level first: per
+        level, (units of the next level in one unit of it, the updates called at the
+        end of each of its units); the last level's unit is one iteration.
+
+        Each update sits at the end of the level of its period, so it is one cond per
+        call instead of a cond (and XLA's copy of the state it may change) at every
+        iteration. The periods, largest first, form a chain where each divides the one
+        before; an update whose period breaks the chain is checked every iteration.
+        The agent's 14 iterations and the model's 4 give ((14, agent), (1, model)); 8
+        and 4 give ((2, agent), (4, model), (1, ()))."""
+        by_period: dict[int, list[str]] = {}
+        for group, period in self.update_periods().items():
+            by_period.setdefault(period, []).append(group)
+        chain, every_iteration = [], []
+        for period in sorted(by_period, reverse=True):
+            if period > 1 and (not chain or chain[-1][0] % period == 0):
+                chain.append((period, tuple(by_period[period])))
+            else:
+                every_iteration += by_period[period]
+        chain.append((1, tuple(every_iteration)))
+        below = [period for period, _ in chain[1:]] + [1]
+        return tuple((period // inner, groups) for (period, groups), inner
+                     in zip(chain, below, strict=True))
+
+    @property
+    def block_iterations(self) -> int:
+        """Loop iterations of one aligned block (the largest period of the chain)."""
+        return math.prod(count for count, _ in self.block_levels())
+
+    def _updates(self, state: TrainState, keys: jax.Array, hp: dict,
+                 groups: tuple[str, ...]) -> tuple[TrainState, dict]:
+        """The updates of `groups` that are due after the current iteration, each under a
+        real branch; `keys`: that iteration's update keys [K, 2] (agent's, model's)."""
+        runs, env_steps = state
+        iteration = env_steps // self.config.num_envs
+        learning = env_steps >= self.learning_starts
+        periods = self.update_periods()
+        calls = {}
+        for group in groups:
+            due = learning & (iteration % periods[group] == 0)
+            update = self._update_agent if group == self.agent.name else self._learn_model
+            runs, metrics = self._maybe(due, functools.partial(update, keys=keys, hp=hp), runs)
+            calls[group] = {"ran": due, "env_steps": env_steps, "metrics": metrics}
+        return TrainState(runs, env_steps), calls
+
+    def _update_agent(self, runs: RunState, keys: jax.Array, hp: dict):
+        """One call's agent updates of every run, the behaviour noise redrawn from the
+        policy before them where it is redrawn with them (`redraw_every` unset)."""
+        if self.agent.redraw_every is None:
+            runs = runs._replace(exploration=self._redraw(
+                runs.exploration, runs.agent.actor_params, runs.key))
+        agent_state, metrics = self.update_agents(runs, keys[:, 0], hp)
+        return runs._replace(agent=agent_state), metrics
+
+    def _learn_model(self, runs: RunState, keys: jax.Array, hp: dict):
+        cur, metrics = jax.vmap(self._learn_curriculum)(runs, keys[:, 1], hp)
+        return runs._replace(curriculum=cur), metrics
+
+    def _redraw(self, exploration: Any, actor_params: Any, keys: jax.Array) -> Any:
+        """New behaviour noise of every run, drawn from its policy (`keys`: the runs'
+        keys, a stream of their own folded off)."""
+        return jax.vmap(self.agent.redraw)(
+            exploration, actor_params, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, 1))
+
+    # ---------------------------------------------------------------- iteration
     def iteration(self, state: TrainState, hp: dict) -> tuple[TrainState, dict]:
-        """One loop iteration of every run: act and step every env, then the episode
-        boundaries, agent updates and model updates that are due."""
+        """One loop iteration of every run, every update checked: act and step every
+        env, then the episode boundaries, agent updates and model updates that are
+        due."""
+        state, _, trace = self._advance(state, hp, tuple(self.update_periods()))
+        return state, trace
+
+    def _advance(self, state: TrainState, hp: dict, groups: tuple[str, ...]):
+        """One iteration with the updates of `groups` (others are called by an
+        enclosing level); returns the state, this iteration's update keys and its
+        trace."""
         runs, env_steps = state
         E = self.config.num_envs
         keys = jax.vmap(lambda k: jax.random.split(k, 5))(runs.key)
@@ -311,45 +398,71 @@ class Trainer:
         random_phase = env_steps < self.settings.warmup_steps
         runs = jax.vmap(self._step_run, in_axes=(0, 0, None))(runs, keys[:, 1], random_phase)
         env_steps = env_steps + E
-        iteration = env_steps // E
 
         def boundary(runs):
             return self.episode_boundaries(runs, keys[:, 2], hp)
 
         # outcomes are masked by `done`, so a step without a boundary reports zeros
         runs, episode = self._maybe(jnp.any(runs.env_state.done > 0), boundary, runs, fill=0)
-
-        learning = env_steps >= self.learning_starts
-
-        def train(runs):
-            agent_state, metrics = self.update_agents(runs, keys[:, 3], hp)
-            return runs._replace(agent=agent_state), metrics
-
-        train_now = learning & (iteration % self.train_period == 0)
-        # new exploration noise, drawn from the policy before this call's updates
         every = self.agent.redraw_every
-        redraw_now = train_now if every is None else iteration % every == 0
+        if every is not None:  # behaviour noise on its own schedule
+            runs = runs._replace(exploration=jax.lax.cond(
+                (env_steps // E) % every == 0, self._redraw, lambda e, *_: e,
+                runs.exploration, runs.agent.actor_params, runs.key))
+        update_keys = keys[:, 3:5]
+        state, calls = self._updates(TrainState(runs, env_steps), update_keys, hp, groups)
+        return state, update_keys, {"episode": episode, "calls": calls}
 
-        def redraw(exploration):
-            return jax.vmap(self.agent.redraw)(
-                exploration, runs.agent.actor_params,
-                jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys[:, 0], 1))
+    def _span(self, carry: tuple, hp: dict, level: int, lo: jax.Array, hi: jax.Array):
+        """Iterations [lo, hi) (traced, counted from the start of the enclosing unit) of
+        the units of `block_levels()[level]` they meet, each unit followed by the updates
+        of its level, which are due where the unit ended on its own end (the updates'
+        period check); the innermost level's unit is one iteration. `carry`: (state,
+        the last iteration's update keys, the chunk's trace, its next free slots)."""
+        levels = self.block_levels()
+        size = math.prod(count for count, _ in levels[level:])  # iterations per unit
+        groups = levels[level][1]
 
-        runs = runs._replace(exploration=jax.lax.cond(redraw_now, redraw, lambda e: e,
-                                                      runs.exploration))
-        runs, agent_metrics = self._maybe(train_now, train, runs)
-        group = self.agent.name
-        metrics = {"episode": episode, group: agent_metrics, "env_steps": env_steps,
-                   "ran": {group: train_now}}
-        if self.learn_period is not None:
-            def learn(runs):
-                cur, m = jax.vmap(self._learn_curriculum)(runs, keys[:, 4], hp)
-                return runs._replace(curriculum=cur), m
+        def unit(k, carry):
+            if level + 1 == len(levels):
+                return self._step(carry, hp, groups)
+            carry = self._span(carry, hp, level + 1, jnp.maximum(lo - k * size, 0),
+                               jnp.minimum(hi - k * size, size))
+            state, keys, trace, slots = carry
+            state, calls = self._updates(state, keys, hp, groups)
+            return state, keys, *_record(trace, slots, {"calls": calls})
 
-            learn_now = learning & (iteration % self.learn_period == 0)
-            runs, metrics["model"] = self._maybe(learn_now, learn, runs)
-            metrics["ran"]["model"] = learn_now
-        return TrainState(runs, env_steps), metrics
+        return jax.lax.fori_loop(lo // size, -(-hi // size), unit, carry)
+
+    def _step(self, carry: tuple, hp: dict, groups: tuple[str, ...]) -> tuple:
+        """One iteration with the updates of `groups`, its trace recorded in the chunk's."""
+        state, _, trace, slots = carry
+        state, keys, step_trace = self._advance(state, hp, groups)
+        return state, keys, *_record(trace, slots, step_trace)
+
+    def _empty_trace(self, state: TrainState, hp: dict, iterations: int) -> tuple[dict, dict]:
+        """A chunk's trace before it runs, and its first free slots: per iteration its
+        episode records; per update group, slots for every call the chunk can meet (a
+        group at a level of period p: iterations // p + 2, partial units at both ends),
+        padded as calls that did not run (metrics NaN)."""
+        template = jax.eval_shape(lambda s: self.iteration(s, hp)[1], state)
+        levels, periods = self.block_levels(), self.update_periods()
+        per_iteration = levels[-1][1]
+
+        def slots(group):
+            return iterations if group in per_iteration else iterations // periods[group] + 2
+
+        def empty(leaf, n, fill):
+            return jnp.full((n, *leaf.shape), fill, leaf.dtype)
+
+        trace = {"episode": jax.tree.map(lambda x: empty(x, iterations, 0), template["episode"]),
+                 "calls": {g: {"ran": empty(c["ran"], slots(g), False),
+                               "env_steps": empty(c["env_steps"], slots(g), 0),
+                               "metrics": jax.tree.map(lambda x, g=g: empty(x, slots(g), jnp.nan),
+                                                       c["metrics"])}
+                           for g, c in template["calls"].items()}}
+        return trace, {"episode": jnp.zeros((), jnp.int32),
+                       **{g: jnp.zeros((), jnp.int32) for g in periods}}
 
     @staticmethod
     def _maybe(predicate: jax.Array, fn, runs: RunState, fill: float = jnp.nan):
@@ -366,9 +479,21 @@ class Trainer:
               evaluate: bool = True) -> tuple[TrainState, dict]:
         """`iterations` loop iterations, then (unless `evaluate` is False, which the
         benchmarks use to time the loop alone) a coverage evaluation; returns summaries
-        (coverage NaN when not evaluated)."""
-        state, trace = jax.lax.scan(lambda s, _: self.iteration(s, hp), state, None,
-                                    length=iterations)
+        (coverage NaN when not evaluated).
+
+        The iterations run as aligned blocks (`block_levels`: each update one cond per
+        call, at the end of the units of its level), from any start step: the units a
+        chunk meets at its ends are partial (loops of traced length), and an update at a
+        unit's end runs only where it is due. The results are those of `iteration`
+        called `iterations` times, which checks every update at every iteration."""
+        if iterations < 1:
+            raise ValueError(f"a chunk runs at least one iteration, not {iterations}")
+        P = self.block_iterations
+        lo = (state.env_steps // self.config.num_envs) % P
+        trace, slots = self._empty_trace(state, hp, iterations)
+        no_keys = jax.vmap(lambda k: jax.random.split(k, 2))(state.runs.key)
+        state, _, trace, _ = self._span((state, no_keys, trace, slots), hp, 0, lo,
+                                        lo + iterations)
         runs = state.runs
         keys = jax.vmap(jax.random.split)(runs.key)
         runs = runs._replace(key=keys[:, 0])
@@ -404,6 +529,22 @@ class Trainer:
         state, metrics = jax.lax.scan(
             lambda s, _: self.chunk(s, hp, sizes[0]), state, None, length=len(sizes))
         return state, metrics
+
+
+def _record(trace: dict, slots: dict, entry: dict) -> tuple[dict, dict]:
+    """`entry` (an iteration's episode records and/or some groups' calls) written into
+    the chunk's trace at the next free slots of its parts."""
+    trace, slots = dict(trace), dict(slots)
+    if "episode" in entry:
+        trace["episode"] = jax.tree.map(lambda t, x: t.at[slots["episode"]].set(x),
+                                        trace["episode"], entry["episode"])
+        slots["episode"] = slots["episode"] + 1
+    trace["calls"] = dict(trace["calls"])
+    for group, calls in entry["calls"].items():
+        trace["calls"][group] = jax.tree.map(lambda t, x, g=group: t.at[slots[g]].set(x),
+                                             trace["calls"][group], calls)
+        slots[group] = slots[group] + 1
+    return trace, slots
 
 
 def make_train(config: TrainConfig) -> Trainer:
