@@ -12,12 +12,12 @@ curriculum's model, pick new goals, evaluate coverage — all inside one `lax.sc
 Per-run work is `jax.vmap`-ed inside; work that is rare — episode boundaries, agent and
 model updates on their schedules — sits under a `lax.cond` whose predicate is reduced
 over the run axis, so it is a real branch (not a select) even with many runs in one
-program. Updates on a schedule sit at the ends of aligned blocks of iterations
-(`block_levels`): a cond per call, not one per iteration, since XLA copies the state a
-cond may change each time the cond runs, taken or not. Inside a boundary, resets and
-the costly part of goal proposals run only for the (run, env) pairs whose episode
-ended (`sparse.map_marked`), since a per-env cond under `vmap` would compute them for
-every env of every run. One loop iteration
+program. Updates on a schedule sit at the ends of windows of iterations between
+multiples of their period (`update_levels`): a cond per call, not one per iteration,
+since XLA copies the state a cond may change each time the cond runs, taken or not.
+Inside a boundary, resets and the costly part of goal proposals run only for the
+(run, env) pairs whose episode ended (`sparse.map_marked`), since a per-env cond under
+`vmap` would compute them for every env of every run. One loop iteration
 advances every parallel env of every run by one step; step counts in the config are
 env steps per run (over its envs).
 """
@@ -314,35 +314,22 @@ class Trainer:
             periods["model"] = self.learn_period
         return periods
 
-    def block_levels(self) -> tuple[tuple[int, tuple[str, ...]], ...]:
-        """The nesting of one aligned block of iterations, outermost level first: per
-        level, (units of the next level in one unit of it, the updates called at the
-        end of each of its units); the last level's unit is one iteration.
+    def update_levels(self) -> tuple[tuple[int, tuple[str, ...]], ...]:
+        """The loop's nesting, outermost first: per level, (its period in iterations, the
+        updates called at the end of each of its windows); the last level's window is
+        one iteration, with the updates due at every iteration.
 
-        Each update sits at the end of the level of its period, so it is one cond per
-        call instead of a cond (and XLA's copy of the state it may change) at every
-        iteration. The periods, largest first, form a chain where each divides the one
-        before; an update whose period breaks the chain is checked every iteration.
-        The agent's 14 iterations and the model's 4 give ((14, agent), (1, model)); 8
-        and 4 give ((2, agent), (4, model), (1, ()))."""
+        A level's windows are the spans between multiples of its period, cut where an
+        outer level's windows end: so each update is one cond per window (about one
+        per call) instead of a cond, and XLA's copy of the state it may change, at
+        every iteration. The agent's 14 iterations and the model's 4 give ((14, agent),
+        (4, model), (1, ())); every iteration's updates give ((1, (agent,)),)."""
         by_period: dict[int, list[str]] = {}
         for group, period in self.update_periods().items():
             by_period.setdefault(period, []).append(group)
-        chain, every_iteration = [], []
-        for period in sorted(by_period, reverse=True):
-            if period > 1 and (not chain or chain[-1][0] % period == 0):
-                chain.append((period, tuple(by_period[period])))
-            else:
-                every_iteration += by_period[period]
-        chain.append((1, tuple(every_iteration)))
-        below = [period for period, _ in chain[1:]] + [1]
-        return tuple((period // inner, groups) for (period, groups), inner
-                     in zip(chain, below, strict=True))
-
-    @property
-    def block_iterations(self) -> int:
-        """Loop iterations of one aligned block (the largest period of the chain)."""
-        return math.prod(count for count, _ in self.block_levels())
+        levels = [(period, tuple(groups)) for period, groups in sorted(by_period.items())[::-1]
+                  if period > 1]
+        return (*levels, (1, tuple(by_period.get(1, ()))))
 
     def _updates(self, state: TrainState, keys: jax.Array, hp: dict,
                  groups: tuple[str, ...]) -> tuple[TrainState, dict]:
@@ -414,25 +401,23 @@ class Trainer:
         return state, update_keys, {"episode": episode, "calls": calls}
 
     def _span(self, carry: tuple, hp: dict, level: int, lo: jax.Array, hi: jax.Array):
-        """Iterations [lo, hi) (traced, counted from the start of the enclosing unit) of
-        the units of `block_levels()[level]` they meet, each unit followed by the updates
-        of its level, which are due where the unit ended on its own end (the updates'
-        period check); the innermost level's unit is one iteration. `carry`: (state,
-        the last iteration's update keys, the chunk's trace, its next free slots)."""
-        levels = self.block_levels()
-        size = math.prod(count for count, _ in levels[level:])  # iterations per unit
-        groups = levels[level][1]
+        """Iterations lo + 1 .. hi (traced; loop iterations numbered from the run's start)
+        through the windows of `update_levels()[level]` they meet, each window followed
+        by the updates of its level, which run where they are due (their period
+        check: a window cut by an outer level's end is not). `carry`: (state, the last
+        iteration's update keys, the chunk's trace, its next free slots)."""
+        period, groups = self.update_levels()[level]
 
-        def unit(k, carry):
-            if level + 1 == len(levels):
+        def window(k, carry):
+            if period == 1:
                 return self._step(carry, hp, groups)
-            carry = self._span(carry, hp, level + 1, jnp.maximum(lo - k * size, 0),
-                               jnp.minimum(hi - k * size, size))
+            carry = self._span(carry, hp, level + 1, jnp.maximum(lo, k * period),
+                               jnp.minimum(hi, (k + 1) * period))
             state, keys, trace, slots = carry
             state, calls = self._updates(state, keys, hp, groups)
             return state, keys, *_record(trace, slots, {"calls": calls})
 
-        return jax.lax.fori_loop(lo // size, -(-hi // size), unit, carry)
+        return jax.lax.fori_loop(lo // period, -(-hi // period), window, carry)
 
     def _step(self, carry: tuple, hp: dict, groups: tuple[str, ...]) -> tuple:
         """One iteration with the updates of `groups`, its trace recorded in the chunk's."""
@@ -442,23 +427,23 @@ class Trainer:
 
     def _empty_trace(self, state: TrainState, hp: dict, iterations: int) -> tuple[dict, dict]:
         """A chunk's trace before it runs, and its first free slots: per iteration its
-        episode records; per update group, slots for every call the chunk can meet (a
-        group at a level of period p: iterations // p + 2, partial units at both ends),
-        padded as calls that did not run (metrics NaN)."""
+        episode records; per update group, a slot for every window its level can meet
+        (iterations // p + 2 for a period p, with the partial ones at the chunk's ends,
+        plus the windows of outer levels, which cut it), padded as calls that did not
+        run (metrics NaN)."""
         template = jax.eval_shape(lambda s: self.iteration(s, hp)[1], state)
-        levels, periods = self.block_levels(), self.update_periods()
-        per_iteration = levels[-1][1]
-
-        def slots(group):
-            return iterations if group in per_iteration else iterations // periods[group] + 2
+        periods, slots, bound = self.update_periods(), {}, 0
+        for period, groups in self.update_levels():
+            bound += iterations // period + 2  # its windows, and those cut by outer ones
+            slots.update({group: iterations if period == 1 else bound for group in groups})
 
         def empty(leaf, n, fill):
             return jnp.full((n, *leaf.shape), fill, leaf.dtype)
 
         trace = {"episode": jax.tree.map(lambda x: empty(x, iterations, 0), template["episode"]),
-                 "calls": {g: {"ran": empty(c["ran"], slots(g), False),
-                               "env_steps": empty(c["env_steps"], slots(g), 0),
-                               "metrics": jax.tree.map(lambda x, g=g: empty(x, slots(g), jnp.nan),
+                 "calls": {g: {"ran": empty(c["ran"], slots[g], False),
+                               "env_steps": empty(c["env_steps"], slots[g], 0),
+                               "metrics": jax.tree.map(lambda x, g=g: empty(x, slots[g], jnp.nan),
                                                        c["metrics"])}
                            for g, c in template["calls"].items()}}
         return trace, {"episode": jnp.zeros((), jnp.int32),
@@ -481,19 +466,19 @@ class Trainer:
         benchmarks use to time the loop alone) a coverage evaluation; returns summaries
         (coverage NaN when not evaluated).
 
-        The iterations run as aligned blocks (`block_levels`: each update one cond per
-        call, at the end of the units of its level), from any start step: the units a
-        chunk meets at its ends are partial (loops of traced length), and an update at a
-        unit's end runs only where it is due. The results are those of `iteration`
-        called `iterations` times, which checks every update at every iteration."""
+        The iterations run in the windows of the update levels (`update_levels`: each
+        update one cond per window of its period), from any start step: windows are
+        loops of traced length, partial at a chunk's ends and where an outer window
+        ends, and an update after a window runs only where it is due. The results are
+        those of `iteration` called `iterations` times, which checks every update at
+        every iteration."""
         if iterations < 1:
             raise ValueError(f"a chunk runs at least one iteration, not {iterations}")
-        P = self.block_iterations
-        lo = (state.env_steps // self.config.num_envs) % P
+        start = state.env_steps // self.config.num_envs
         trace, slots = self._empty_trace(state, hp, iterations)
         no_keys = jax.vmap(lambda k: jax.random.split(k, 2))(state.runs.key)
-        state, _, trace, _ = self._span((state, no_keys, trace, slots), hp, 0, lo,
-                                        lo + iterations)
+        state, _, trace, _ = self._span((state, no_keys, trace, slots), hp, 0, start,
+                                        start + iterations)
         runs = state.runs
         keys = jax.vmap(jax.random.split)(runs.key)
         runs = runs._replace(key=keys[:, 0])

@@ -226,45 +226,44 @@ def test_rare_work_stays_under_real_branches(tiny_overrides):
 
 
 @pytest.mark.parametrize("sac_every, model_every, num_envs, levels", [
-    (14, 4, 1, ((14, ("sac",)), (1, ("model",)))),  # the paper's: 4 does not divide 14
-    (8, 4, 1, ((2, ("sac",)), (4, ("model",)), (1, ()))),
-    (4, 8, 2, ((2, ("model",)), (2, ("sac",)), (1, ()))),  # 2 envs: 2 and 4 iterations
+    (14, 4, 1, ((14, ("sac",)), (4, ("model",)), (1, ()))),  # the paper's
+    (4, 8, 2, ((4, ("model",)), (2, ("sac",)), (1, ()))),  # 2 envs: 2 and 4 iterations
     (6, 6, 1, ((6, ("sac", "model")), (1, ()))),
     (1, 4, 1, ((4, ("model",)), (1, ("sac",)))),
 ])
-def test_block_levels(tiny_overrides, sac_every, model_every, num_envs, levels):
+def test_update_levels(tiny_overrides, sac_every, model_every, num_envs, levels):
     config = resolve(overrides=tiny_overrides + [
         f"sac.train_every={sac_every}", f"pcl.mdn.train_every={model_every}",
         f"num_envs={num_envs}", "eval_every=800"], curriculum="pcl")
-    trainer = make_train(config)
-    assert trainer.block_levels() == levels
-    assert trainer.block_iterations == levels[0][0] * levels[1][0]
+    assert make_train(config).update_levels() == levels
 
 
-BLOCK_CASES = {
-    # nested periods (model inside the agent's block), 2 envs, gSDE redrawn with updates
+WINDOW_CASES = {
+    # nested periods (the model's windows inside the agent's), 2 envs, gSDE redrawn
+    # with the agent's updates
     "nested": ["sac.train_every=8", "pcl.mdn.train_every=4", "num_envs=2",
                "sac.exploration=gsde"],
-    # the paper's non-nested periods, gSDE redrawn on its own schedule
+    # the paper's periods (the agent's windows cut the model's), gSDE redrawn on its
+    # own schedule
     "crossed": ["sac.train_every=14", "pcl.mdn.train_every=4", "sac.exploration=gsde",
                 "sac.gsde_resample_every=3"],
 }
 
 
-@pytest.mark.parametrize("case", BLOCK_CASES)
+@pytest.mark.parametrize("case", WINDOW_CASES)
 def test_chunks_give_the_results_of_iterations_one_by_one(tiny_overrides, case):
-    """Three chunks of 2 PCL runs, of 4 blocks and 3 iterations each (so the second and
-    third start off a block boundary, with a head, blocks and a tail), leave every leaf
+    """Three chunks of 2 PCL runs, of 4 agent periods and 3 iterations each (so the
+    second and third start in the middle of windows, and end there), leave every leaf
     of the state bit-identical to `Trainer.iteration` called one iteration at a time,
     which checks every update at every iteration (the chunk's end splitting the keys as
     an evaluation does); and their episode counts match."""
-    config = resolve(overrides=tiny_overrides + BLOCK_CASES[case] + [
+    config = resolve(overrides=tiny_overrides + WINDOW_CASES[case] + [
         "pcl.mdn.hidden=[16]", "pcl.num_samples=16", "pcl.warmup_episodes=1",
         "sac.warmup_steps=40", "sac.batch_size=32"], curriculum="pcl", steps=800, seeds=2)
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
     start = trainer.init(run_keys(config), hp)
-    iterations = 4 * trainer.block_iterations + 3
+    iterations = 4 * trainer.update_levels()[0][0] + 3
     chunk = jax.jit(trainer.chunk, static_argnums=(2, 3))
     state, episodes = start, 0
     for _ in range(3):
@@ -288,12 +287,12 @@ def test_chunks_give_the_results_of_iterations_one_by_one(tiny_overrides, case):
     assert ended.min() >= 2  # episodes ended, so goals were proposed on the way
 
 
-def test_an_aligned_block_calls_its_updates_once(tiny_overrides):
+def test_scheduled_updates_are_one_cond_per_window(tiny_overrides):
     """In the jaxpr of a chunk (agent every 14 iterations, model every 4), every SAC
-    update matmul sits under a cond in the loop over blocks, outside the loop of
-    iterations inside each block (one cond per call), and every model update matmul
-    under a cond in that loop of iterations (a cond per iteration): the agent's cond is
-    no longer in the per-iteration loop."""
+    update matmul sits under a cond in the loop over the agent's windows, every model
+    update matmul under a cond in the loop over the model's windows inside it, and every
+    goal proposal matmul in the loop over iterations inside that: no update is a cond
+    at every iteration any more."""
     config = resolve(overrides=tiny_overrides + [
         "sac.train_every=14", "pcl.mdn.train_every=4", "sac.batch_size=23",
         "pcl.mdn.batch_size=29", "pcl.mdn.hidden=[16]", "pcl.num_samples=37"],
@@ -302,11 +301,12 @@ def test_an_aligned_block_calls_its_updates_once(tiny_overrides):
     hp = stack_hyperparameters(config)
     state = jax.eval_shape(trainer.init, run_keys(config), hp)
     jaxpr = jax.make_jaxpr(lambda s: trainer.chunk(s, hp, 30, False))(state).jaxpr
-    found = {23: [], 29: []}
+    found = {23: [], 29: [], 37: []}
     for context, shapes in matmuls(jaxpr):
         for size, seen in found.items():
             if any(size in shape for shape in shapes):
                 seen.append(context)
-    assert found[23] and found[29]
+    assert all(found.values()), {size: len(seen) for size, seen in found.items()}
     assert all(context[:2] == ("while", "cond") for context in found[23]), found[23]
     assert all(context[:3] == ("while", "while", "cond") for context in found[29]), found[29]
+    assert all(context[:4] == ("while", "while", "while", "cond") for context in found[37])
