@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from pcljax.config import resolve
 from pcljax.loop import ChunkResult, Program, drive
@@ -276,14 +277,20 @@ def loop_program(env: str, curriculum: str, config_name: str, seeds: int,
 def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
                     total_steps: int, hp_batch: Callable | None = None,
                     extra: tuple[str, ...] = (), desynchronise: bool = False,
-                    agent: str = "sac") -> dict:
+                    agent: str = "sac", repeats: int = 1) -> dict:
     """Aggregate env steps/s of the training loop (coverage evaluation excluded) over
     about `total_steps` env steps of all `seeds` runs, once learning has started
-    (arguments as `loop_program`'s; `desynchronise` as `LoopProgram.warm`'s)."""
+    (arguments as `loop_program`'s; `desynchronise` as `LoopProgram.warm`'s): the median
+    of `repeats` chunks timed one after another."""
     program = loop_program(env, curriculum, config_name, seeds, total_steps, hp_batch, extra,
                            agent)
     config, trainer = program.config, program.trainer
-    seconds = program.timed(program.warm(desynchronise)).seconds
+    state, timings = program.warm(desynchronise), []
+    for _ in range(repeats):
+        result = program.timed(state)
+        state = result.state
+        timings.append(result.seconds)
+    seconds = float(np.median(timings))
     steps = seeds * program.iterations * config.num_envs
     return {"env": env, "config": config_name, "curriculum": curriculum, "runs": seeds,
             "hp_batch": hp_batch is not None, "extra": list(extra),
@@ -291,7 +298,7 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
             "run_updates": "sequential" if trainer.updates_sequentially(seeds) else "vmapped",
             "steps_per_s": steps / seconds,
             "per_run_steps_per_s": steps / seconds / seeds, "compile_s": program.compile_s,
-            "timed_steps": steps, "devices": len(jax.local_devices()),
+            "timed_steps": steps, "repeats": repeats, "devices": len(jax.local_devices()),
             "agent": config.agent,
             # "sac_train_every": the agent's, named as in earlier result files
             "schedule": {"sac_train_every": trainer.settings.train_every,

@@ -61,6 +61,9 @@ def parse_args() -> argparse.Namespace:
                         help="loop rows of several runs also once with episodes ending at "
                         "different steps (as success makes them), where goal proposals "
                         "are no longer batched by a shared time limit")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="chunks timed one after another per loop row (the median is "
+                        "reported; this machine's run-to-run noise is about 10%%)")
     parser.add_argument("--hp-batch", type=int, default=4,
                         help="runs of the batch with differing hyperparameters (0: none)")
     parser.add_argument("--baseline-configs", nargs="+", default=["small", "medium", "paper"],
@@ -154,7 +157,7 @@ def main() -> None:
         hp_batch = (lambda c: spread_hyperparameters(c, runs)) if spread else None
         row = measure.loop_throughput(env, curriculum, config, runs,
                                       int(LOOP_STEPS[config] * scale * 4), hp_batch, extra,
-                                      desynchronise, args.agent)
+                                      desynchronise, args.agent, args.repeats)
         bound = measure.flops_per_env_step(costs(env, config), row)  # NaN if uncounted
         row["bound_steps_per_s"] = peak["matmul_peak_gflops"] * 1e9 / bound
         row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]
