@@ -263,7 +263,7 @@ def loop_program(env: str, curriculum: str, config_name: str, seeds: int,
     config = resolve(env=env, curriculum=curriculum, seeds=seeds,
                      overrides=[*overrides(config_name, agent), *extra])
     trainer = make_train(config)
-    period = math.lcm(trainer.train_period, trainer.learn_period or 1)
+    period = math.lcm(*trainer.update_periods().values())
     per_run = max(total_steps // seeds, trainer.env.episode_length)
     iterations = -(-per_run // (period * config.num_envs)) * period
     hp = shard_runs(hp_batch(config) if hp_batch else stack_hyperparameters(config), seeds)

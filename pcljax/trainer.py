@@ -432,7 +432,7 @@ class Trainer:
         plus the windows of outer levels, which cut it), padded as calls that did not
         run (metrics NaN)."""
         template = jax.eval_shape(lambda s: self.iteration(s, hp)[1], state)
-        periods, slots, bound = self.update_periods(), {}, 0
+        slots, bound = {}, 0  # per group, the calls its trace has room for
         for period, groups in self.update_levels():
             bound += iterations // period + 2  # its windows, and those cut by outer ones
             slots.update({group: iterations if period == 1 else bound for group in groups})
@@ -447,7 +447,7 @@ class Trainer:
                                                        c["metrics"])}
                            for g, c in template["calls"].items()}}
         return trace, {"episode": jnp.zeros((), jnp.int32),
-                       **{g: jnp.zeros((), jnp.int32) for g in periods}}
+                       **{g: jnp.zeros((), jnp.int32) for g in slots}}
 
     @staticmethod
     def _maybe(predicate: jax.Array, fn, runs: RunState, fill: float = jnp.nan):
