@@ -84,12 +84,21 @@ def agent_config(config: TrainConfig) -> AgentConfig:
 
 # ------------------------------------------------------------- updating many runs
 #: `run_updates = "auto"` updates runs one after another on a CPU when the update is at
-#: least this large (batch size x critic multiply-adds per sample): the paper-like
-#: [400, 600, 600] / batch 900 is 5.4e8, the default [256, 256] / 256 is 1.7e7
+#: least this large (`update_size`): the paper-like [400, 600, 600] / batch 900 is 5.4e8,
+#: the default [256, 256] / 256 is 1.7e7
 SEQUENTIAL_UPDATE_SIZE = 1e8
 
 
-def sequential_updates(config: TrainConfig, obs_size: int, env: GoalEnv) -> bool:
+def update_size(config: TrainConfig) -> int:
+    """Batch size x the critic's multiply-adds per sample, less its input layer (a few
+    numbers wide in our envs, so a few percent at most): known from the config alone,
+    before any env or device exists."""
+    settings = agent_config(config)
+    widths = [*settings.hidden, 1]
+    return settings.batch_size * sum(a * b for a, b in zip(widths, widths[1:], strict=False))
+
+
+def sequential_updates(config: TrainConfig) -> bool:
     """Whether the agent updates of a batch's runs go one after another (`lax.map`)
     rather than vmapped: on a CPU each large update already keeps every core busy, and
     XLA's batched matmuls ran below its plain ones (paper config on 2 cores,
@@ -97,12 +106,9 @@ def sequential_updates(config: TrainConfig, obs_size: int, env: GoalEnv) -> bool
     accelerators batching wins."""
     if config.run_updates != "auto":
         return config.run_updates == "sequential"
-    settings = agent_config(config)
-    widths = [obs_size + env.goal_size + env.action_size, *settings.hidden, 1]
-    macs = sum(a * b for a, b in zip(widths, widths[1:], strict=False))
     # one CPU device only: a map over a run axis sharded across devices would gather it
     return (jax.default_backend() == "cpu" and len(jax.local_devices()) == 1
-            and settings.batch_size * macs >= SEQUENTIAL_UPDATE_SIZE)
+            and update_size(config) >= SEQUENTIAL_UPDATE_SIZE)
 
 
 def update_many(agent: Agent, state: Any, batches: dict, key: jax.Array,

@@ -13,10 +13,13 @@ import json
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
+
+if TYPE_CHECKING:
+    from pcljax.config import TrainConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Goal-conditioned RL with probabilistic curriculum learning, in JAX.")
@@ -60,6 +63,23 @@ CONFIG_OPTIONS = {
         help="Vary a traced hyperparameter across runs, all in one compiled program: "
              "--vary sac.learning_rate=1e-3,3e-4 (repeatable; runs = seeds x combinations).")],
 }
+
+
+#: `train`'s and `sweep`'s choice of how many JAX devices the CPU is split into
+CPU_DEVICES_OPTION = Annotated[int | None, typer.Option(
+    help="JAX devices the CPU is split into, the runs sharded over them (default: as "
+         "many as the cores, if they divide the runs and the agent's updates are small; "
+         "pcljax.runs.cpu_devices). No effect on a GPU.")]
+
+
+def split_cpu(count: int | None, runs: int, config: TrainConfig) -> None:
+    """`runs.use_cpu_devices` before anything starts JAX; refuses a bad count (exit 2)."""
+    from pcljax.runs import use_cpu_devices
+
+    try:
+        use_cpu_devices(count, runs, config)
+    except ValueError as error:
+        fail(f"--cpu-devices: {error}")
 
 
 def option_flag(name: str) -> str:
@@ -158,6 +178,7 @@ def train(
         "--tensorboard/--no-tensorboard",
         help="TensorBoard events in RUN/tensorboard (default: if tensorboardX is installed).")
     ] = None,
+    cpu_devices: CPU_DEVICES_OPTION = None,
 ) -> None:
     """Train K runs of an agent (SAC by default) with a goal curriculum; write config,
     metrics, checkpoints and the coverage plot."""
@@ -174,12 +195,14 @@ def train(
             fail(f"--resume continues the run with its own config; drop {given[0]}")
         try:
             cfg = io.open_run(resume)
+            split_cpu(cpu_devices, cfg.runs, cfg)
             with stops_reported(resume):
                 records = runner.resume(resume, progress=progress, tensorboard=tensorboard)
         except (io.RunDirError, ConfigError, ValueError) as error:
             fail(str(error))
     else:
         cfg = resolve_options(options)
+        split_cpu(cpu_devices, cfg.runs, cfg)
         try:
             if out is None:
                 out = Path("runs") / f"{cfg.env.replace('/', '-')}-{cfg.curriculum}-" \
@@ -217,6 +240,7 @@ def sweep(
     prune: Annotated[bool, typer.Option(
         help="Stop trials below the median coverage of finished ones.")] = True,
     sampler_seed: Annotated[int | None, typer.Option(help="Seed of the TPE sampler.")] = None,
+    cpu_devices: CPU_DEVICES_OPTION = None,
 ) -> None:
     """Tune hyperparameters with Optuna's TPE over the paper's bounds table; the
     objective is final coverage. Other values come from the config and options."""
@@ -229,6 +253,7 @@ def sweep(
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # our own lines say what happens
 
     base = resolve_options(options)
+    split_cpu(cpu_devices, batch * base.seeds, base)
     console = Console(stderr=True)
     try:
         tuning.check_base(base, trials, batch, space)

@@ -1,5 +1,6 @@
 """The run axis in one place: which seed and hyperparameters each run of a batch has,
-its PRNG key, and how the batch is placed on the local devices.
+its PRNG key, and how the batch is placed on the local devices (on a CPU: how many
+devices the cores are split into, `cpu_devices`).
 
 Order: variant-major, seed fastest. Run r of a config trains variant r // seeds of
 `config.vary` on seed `config.seed + r % seeds`, so every variant sees the same seeds;
@@ -8,13 +9,18 @@ a sweep's batch of trials is ordered the same way, trial-major.
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pcljax.agent import SEQUENTIAL_UPDATE_SIZE, update_size
 from pcljax.config import TrainConfig, hyperparameters, variants
+
+#: what sets the CPU device count if the user chose one (`use_cpu_devices` leaves it)
+CPU_DEVICE_SETTINGS = ("--xla_force_host_platform_device_count", "JAX_NUM_CPU_DEVICES")
 
 
 def batch_hyperparameters(configs: list[TrainConfig], seeds: int) -> dict:
@@ -90,3 +96,41 @@ def shard_runs(tree: Any, runs: int) -> Any:
         return jax.device_put(leaf, split if leading else replicated)
 
     return jax.tree.map(place, tree)
+
+
+def cpu_devices(runs: int, config: TrainConfig, cores: int | None = None) -> int:
+    """How many CPU devices a batch of `runs` runs of `config` trains fastest on: the
+    most, up to the core count, that divide the runs; 1 where the agent's updates are
+    large (`agent.SEQUENTIAL_UPDATE_SIZE`), which one run after another on one device
+    keeps every core busy with.
+
+    XLA runs a device's elementwise work on one core, and at small networks most of the
+    work is elementwise: 16 PCL runs of [64, 64] / batch 256 on 2 cores gave 789 env
+    steps/s on two devices and 523 on one (`python -m benchmarks.run --quick --sections
+    loop --envs dc_motor --configs small --runs 1 16 --hp-batch 0 --host-devices 2`,
+    then 1); [256, 256] gave 1.13x; the paper's [400, 600, 600] / 900 none."""
+    cores = cores or os.cpu_count() or 1
+    if update_size(config) >= SEQUENTIAL_UPDATE_SIZE:
+        return 1
+    return max(d for d in range(1, min(runs, cores) + 1) if runs % d == 0)
+
+
+def use_cpu_devices(count: int | None, runs: int, config: TrainConfig) -> None:
+    """Split the CPU into `count` JAX devices (None: `cpu_devices`' choice, unless
+    XLA_FLAGS or JAX_NUM_CPU_DEVICES already sets a count). It must come before JAX
+    starts its backends; after that an explicit `count` other than the one in effect
+    raises ValueError, and None leaves the devices as they are. Accelerators are not
+    affected: their devices stay the local ones."""
+    chosen = any(name in os.environ.get("XLA_FLAGS", "") or name in os.environ
+                 for name in CPU_DEVICE_SETTINGS)
+    if count is None and chosen:
+        return
+    if count is not None and count < 1:
+        raise ValueError(f"the CPU device count must be >= 1, got {count}")
+    try:
+        jax.config.update("jax_num_cpu_devices", count or cpu_devices(runs, config))
+    except RuntimeError:
+        started = len(jax.devices("cpu"))
+        if count is not None and count != started:
+            raise ValueError(f"{count} CPU devices asked for after JAX started with "
+                             f"{started}") from None

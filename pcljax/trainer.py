@@ -129,7 +129,7 @@ class Trainer:
         self.evaluate = make_evaluate(env, self.evaluation_policy)
         # HER's relabelling is compiled in if any run of the batch relabels
         self.use_her = any(c.replay.her_ratio > 0 for _, c in variants(config))
-        self.sequential_updates = sequential_updates(config, self.obs_size, env)
+        self.sequential_updates = sequential_updates(config)
 
     # ------------------------------------------------------------------- pieces
     def evaluation_policy(self, policy: tuple, x: jax.Array, key: jax.Array) -> jax.Array:

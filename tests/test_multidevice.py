@@ -1,4 +1,5 @@
-"""Runs sharded over two (forced) host devices give the single-device results."""
+"""Runs sharded over two (forced) host devices give the single-device results; how
+many devices the CPU is split into."""
 
 import json
 import os
@@ -6,6 +7,10 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
+
+from pcljax.config import resolve
+from pcljax.runs import cpu_devices
 
 SCRIPT = """
 import json, sys
@@ -71,3 +76,41 @@ def test_a_sweep_batch_is_split_over_the_devices(tiny_overrides):
         text=True, check=True).stdout.strip().splitlines()[-1])
     assert two["devices"] == [2, 2] and one["devices"] == [1, 1]
     assert two["coverage"] == one["coverage"]
+
+
+@pytest.mark.parametrize("runs, cores, hidden, devices", [
+    (16, 2, "[64, 64]", 2),
+    (6, 4, "[64, 64]", 3),  # the most that divide the runs
+    (3, 2, "[64, 64]", 1),
+    (1, 8, "[64, 64]", 1),
+    (16, 2, "[400, 600, 600]", 1),  # large updates: one after another on one device
+])
+def test_cpu_devices(runs, cores, hidden, devices):
+    batch = 900 if hidden.startswith("[400") else 256
+    config = resolve(overrides=[f"sac.hidden={hidden}", f"sac.batch_size={batch}"])
+    assert cpu_devices(runs, config, cores) == devices
+
+
+SPLIT_SCRIPT = """
+import os, sys
+os.cpu_count = lambda: 2
+import jax
+from pcljax.config import resolve
+from pcljax.runs import use_cpu_devices
+count = None if sys.argv[1] == "auto" else int(sys.argv[1])
+use_cpu_devices(count, 4, resolve(seeds=4))
+print(len(jax.devices()))
+"""
+
+
+@pytest.mark.parametrize("count, xla_flags, devices", [
+    ("auto", "", 2),
+    ("auto", "--xla_force_host_platform_device_count=1", 1),  # the user's choice kept
+    ("4", "--xla_force_host_platform_device_count=1", 4),  # an explicit count wins
+])
+def test_a_fresh_process_splits_the_cpu(count, xla_flags, devices):
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
+    env["XLA_FLAGS"] = xla_flags
+    out = subprocess.run([sys.executable, "-c", SPLIT_SCRIPT, count], env=env,
+                         capture_output=True, text=True, check=True)
+    assert int(out.stdout.strip().splitlines()[-1]) == devices
