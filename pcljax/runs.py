@@ -105,10 +105,11 @@ def cpu_devices(runs: int, config: TrainConfig, cores: int | None = None) -> int
     keeps every core busy with.
 
     XLA runs a device's elementwise work on one core, and at small networks most of the
-    work is elementwise: 16 PCL runs of [64, 64] / batch 256 on 2 cores gave 789 env
-    steps/s on two devices and 523 on one (`python -m benchmarks.run --quick --sections
-    loop --envs dc_motor --configs small --runs 1 16 --hp-batch 0 --host-devices 2`,
-    then 1); [256, 256] gave 1.13x; the paper's [400, 600, 600] / 900 none."""
+    work is elementwise: 16 PCL runs of [64, 64] / batch 256 on 2 cores gave 732 env
+    steps/s on two devices and 512 on one (`python -m benchmarks.run --quick --sections
+    peak loop --envs dc_motor --configs small --runs 1 16 --hp-batch 0 --repeats 3
+    --host-devices 1`, then 2); [256, 256] gave 1.13x; the paper's [400, 600, 600] / 900
+    none (README, "What was changed for speed")."""
     cores = cores or os.cpu_count() or 1
     if update_size(config) >= SEQUENTIAL_UPDATE_SIZE:
         return 1
