@@ -90,9 +90,10 @@ SEQUENTIAL_UPDATE_SIZE = 1e8
 
 
 def update_size(config: TrainConfig) -> int:
-    """Batch size x the critic's multiply-adds per sample, less its input layer (a few
-    numbers wide in our envs, so a few percent at most): known from the config alone,
-    before any env or device exists."""
+    """Batch size x the critic's multiply-adds per sample past its input layer (whose
+    width, the env's obs + goal + action, is not known before the env is built): known
+    from the config alone, before any env or device exists. Against the 1e8 threshold
+    the input layer, a few numbers wide in our envs, does not change a decision."""
     settings = agent_config(config)
     widths = [*settings.hidden, 1]
     return settings.batch_size * sum(a * b for a, b in zip(widths, widths[1:], strict=False))

@@ -65,13 +65,6 @@ CONFIG_OPTIONS = {
 }
 
 
-#: `train`'s and `sweep`'s choice of how many JAX devices the CPU is split into
-CPU_DEVICES_OPTION = Annotated[int | None, typer.Option(
-    help="JAX devices the CPU is split into, the runs sharded over them (default: as "
-         "many as the cores, if they divide the runs and the agent's updates are small; "
-         "pcljax.runs.cpu_devices). No effect on a GPU.")]
-
-
 def split_cpu(count: int | None, runs: int, config: TrainConfig) -> None:
     """`runs.use_cpu_devices` before anything starts JAX; refuses a bad count (exit 2)."""
     from pcljax.runs import use_cpu_devices
@@ -178,7 +171,11 @@ def train(
         "--tensorboard/--no-tensorboard",
         help="TensorBoard events in RUN/tensorboard (default: if tensorboardX is installed).")
     ] = None,
-    cpu_devices: CPU_DEVICES_OPTION = None,
+    cpu_devices: Annotated[int | None, typer.Option(
+        help="JAX devices the CPU is split into, the runs sharded over them (default: "
+             "the most, up to the cores, that divide the runs; one where the agent's "
+             "updates are large; a count XLA_FLAGS or JAX_NUM_CPU_DEVICES sets is kept; "
+             "pcljax.runs.cpu_devices). No effect on a GPU.")] = None,
 ) -> None:
     """Train K runs of an agent (SAC by default) with a goal curriculum; write config,
     metrics, checkpoints and the coverage plot."""
@@ -240,7 +237,6 @@ def sweep(
     prune: Annotated[bool, typer.Option(
         help="Stop trials below the median coverage of finished ones.")] = True,
     sampler_seed: Annotated[int | None, typer.Option(help="Seed of the TPE sampler.")] = None,
-    cpu_devices: CPU_DEVICES_OPTION = None,
 ) -> None:
     """Tune hyperparameters with Optuna's TPE over the paper's bounds table; the
     objective is final coverage. Other values come from the config and options."""
@@ -253,7 +249,6 @@ def sweep(
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # our own lines say what happens
 
     base = resolve_options(options)
-    split_cpu(cpu_devices, batch * base.seeds, base)
     console = Console(stderr=True)
     try:
         tuning.check_base(base, trials, batch, space)

@@ -123,7 +123,8 @@ def resume(out: str | Path, console: Console | None = None, progress: bool = Tru
            tensorboard: bool | None = None) -> list[dict]:
     """Continue the run in folder `out` from its newest checkpoint to the end; return all
     its metric records. Records written after that checkpoint (by a killed run) are
-    recomputed, so the result equals an uninterrupted run of the same seeds."""
+    recomputed, so the result equals an uninterrupted run of the same seeds on the same
+    number of devices."""
     out = Path(out)
     config = io.open_run(out)
     step = io.latest_checkpoint(out)

@@ -69,8 +69,9 @@ def refuse(runner, tmp_path, *args, match):
     (["--agent", "td3", "--set", "td3.policy_delay=0"], "td3.policy_delay must be >= 1"),
     (["--agent", "td3", "--set", "td3.batch_size=9999999"], "larger than replay.capacity"),
     (["--cpu-devices", "0"], "the CPU device count must be >= 1, got 0"),
+    (["--seeds", "4", "--cpu-devices", "3"], "3 CPU devices do not divide the 4 runs"),
     # this process's JAX started with one CPU device (conftest)
-    (["--cpu-devices", "3"], "3 CPU devices asked for after JAX started with 1"),
+    (["--seeds", "2", "--cpu-devices", "2"], "2 CPU devices asked for after JAX started with 1"),
 ])
 def test_refusals(runner, tmp_path, args, match):
     refuse(runner, tmp_path, *args, match=match)

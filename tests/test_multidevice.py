@@ -3,6 +3,7 @@ many devices the CPU is split into."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -91,9 +92,13 @@ def test_cpu_devices(runs, cores, hidden, devices):
     assert cpu_devices(runs, config, cores) == devices
 
 
-SPLIT_SCRIPT = """
+TWO_CORES = """
 import os, sys
+os.sched_getaffinity = lambda pid: {0, 1}
 os.cpu_count = lambda: 2
+"""
+
+SPLIT_SCRIPT = TWO_CORES + """
 import jax
 from pcljax.config import resolve
 from pcljax.runs import use_cpu_devices
@@ -103,14 +108,40 @@ print(len(jax.devices()))
 """
 
 
-@pytest.mark.parametrize("count, xla_flags, devices", [
-    ("auto", "", 2),
-    ("auto", "--xla_force_host_platform_device_count=1", 1),  # the user's choice kept
-    ("4", "--xla_force_host_platform_device_count=1", 4),  # an explicit count wins
+def fresh_env(**settings):
+    """This process's environment less any CPU device count, plus `settings`."""
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
+    return {**env, **settings}
+
+
+@pytest.mark.parametrize("count, settings, devices", [
+    ("auto", {}, 2),
+    # the user's choice kept
+    ("auto", {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}, 1),
+    ("auto", {"JAX_NUM_CPU_DEVICES": "1"}, 1),
+    ("4", {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}, 4),  # explicit wins
 ])
-def test_a_fresh_process_splits_the_cpu(count, xla_flags, devices):
-    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
-    env["XLA_FLAGS"] = xla_flags
-    out = subprocess.run([sys.executable, "-c", SPLIT_SCRIPT, count], env=env,
+def test_a_fresh_process_splits_the_cpu(count, settings, devices):
+    out = subprocess.run([sys.executable, "-c", SPLIT_SCRIPT, count], env=fresh_env(**settings),
                          capture_output=True, text=True, check=True)
     assert int(out.stdout.strip().splitlines()[-1]) == devices
+
+
+TRAIN_SCRIPT = TWO_CORES + """
+from pcljax.cli import app
+app(sys.argv[1:])
+"""
+
+
+def test_pcljax_train_splits_the_cpu_by_default(tiny_overrides, tmp_path):
+    """The CLI's wiring: 2 runs on 2 (patched) cores train on 2 devices, and so does
+    the resume of the run from its first checkpoint."""
+    run = tmp_path / "run"
+    args = ["train", "--seeds", "2", "--steps", "800", "--no-progress", "--out", str(run),
+            "--set=checkpoint_every=400", *[f"--set={item}" for item in tiny_overrides]]
+    for command in (args, ["train", "--resume", str(run), "--no-progress"]):
+        out = subprocess.run([sys.executable, "-c", TRAIN_SCRIPT, *command],
+                             env=fresh_env(), capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        assert "on 2 device(s)" in " ".join((out.stdout + out.stderr).split())
+        shutil.rmtree(run / "checkpoints" / "800", ignore_errors=True)  # as if stopped at 400
