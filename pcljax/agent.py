@@ -99,6 +99,13 @@ def update_size(config: TrainConfig) -> int:
     return settings.batch_size * sum(a * b for a, b in zip(widths, widths[1:], strict=False))
 
 
+def large_updates(config: TrainConfig) -> bool:
+    """Whether the agent's update is large enough (`SEQUENTIAL_UPDATE_SIZE`) to keep every
+    CPU core busy on its own: then a CPU batch's runs update one after another on one
+    device, neither vmapped nor split over devices (`runs.cpu_devices`)."""
+    return update_size(config) >= SEQUENTIAL_UPDATE_SIZE
+
+
 def sequential_updates(config: TrainConfig) -> bool:
     """Whether the agent updates of a batch's runs go one after another (`lax.map`)
     rather than vmapped: on a CPU each large update already keeps every core busy, and
@@ -109,7 +116,7 @@ def sequential_updates(config: TrainConfig) -> bool:
         return config.run_updates == "sequential"
     # one CPU device only: a map over a run axis sharded across devices would gather it
     return (jax.default_backend() == "cpu" and len(jax.local_devices()) == 1
-            and update_size(config) >= SEQUENTIAL_UPDATE_SIZE)
+            and large_updates(config))
 
 
 def update_many(agent: Agent, state: Any, batches: dict, key: jax.Array,

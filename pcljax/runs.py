@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pcljax.agent import SEQUENTIAL_UPDATE_SIZE, update_size
+from pcljax.agent import large_updates
 from pcljax.config import TrainConfig, hyperparameters, variants
 
 
@@ -106,8 +106,8 @@ def usable_cores() -> int:
 def cpu_devices(runs: int, config: TrainConfig, cores: int | None = None) -> int:
     """How many CPU devices a batch of `runs` runs of `config` trains fastest on: the
     most, up to the core count (`usable_cores`), that divide the runs; 1 where the
-    agent's updates are large (`agent.SEQUENTIAL_UPDATE_SIZE`), since those, one run
-    after another on one device, already keep every core busy.
+    agent's updates are large (`agent.large_updates`), since those, one run after
+    another on one device, already keep every core busy.
 
     XLA runs a device's elementwise work on one core, and at small networks much of the
     work is elementwise: 16 PCL runs of [64, 64] / batch 256 on 2 cores gave 732 env
@@ -117,7 +117,7 @@ def cpu_devices(runs: int, config: TrainConfig, cores: int | None = None) -> int
     paper's [400, 600, 600] / 900 two devices were slower (README, "What was changed for
     speed")."""
     cores = cores or usable_cores()
-    if runs < 2 or update_size(config) >= SEQUENTIAL_UPDATE_SIZE:
+    if runs < 2 or large_updates(config):
         return 1
     return max(d for d in range(1, min(runs, cores) + 1) if runs % d == 0)
 
