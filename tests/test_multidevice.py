@@ -79,17 +79,19 @@ def test_a_sweep_batch_is_split_over_the_devices(tiny_overrides):
     assert two["coverage"] == one["coverage"]
 
 
-@pytest.mark.parametrize("runs, cores, hidden, devices", [
-    (16, 2, "[64, 64]", 2),
-    (6, 4, "[64, 64]", 3),  # the most that divide the runs
-    (3, 2, "[64, 64]", 1),
-    (1, 8, "[64, 64]", 1),
-    (16, 2, "[400, 600, 600]", 1),  # large updates: one after another on one device
+SMALL = ["sac.hidden=[64, 64]", "sac.batch_size=256"]
+PAPER = ["sac.hidden=[400, 600, 600]", "sac.batch_size=900"]
+
+
+@pytest.mark.parametrize("runs, cores, setting, devices", [
+    (16, 2, SMALL, 2),
+    (6, 4, SMALL, 3),  # the most that divide the runs
+    (3, 2, SMALL, 1),
+    (1, 8, SMALL, 1),
+    (16, 2, PAPER, 1),  # large updates: one after another on one device
 ])
-def test_cpu_devices(runs, cores, hidden, devices):
-    batch = 900 if hidden.startswith("[400") else 256
-    config = resolve(overrides=[f"sac.hidden={hidden}", f"sac.batch_size={batch}"])
-    assert cpu_devices(runs, config, cores) == devices
+def test_cpu_devices(runs, cores, setting, devices):
+    assert cpu_devices(runs, resolve(overrides=setting), cores) == devices
 
 
 TWO_CORES = """
