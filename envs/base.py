@@ -160,6 +160,19 @@ class GoalEnv(Env, abc.ABC):
         paid = success if self.reward_type == "hold" else within
         return jnp.asarray(paid, jnp.float32) * self.sparse_reward
 
+    def arrival_value(self, gamma: jax.Array) -> jax.Array:
+        """The discounted return of an episode within tolerance from its first step on
+        until it succeeds: R gamma^(H-1) under "hold", R (1 - gamma^H) / (1 - gamma)
+        under "per_step" (H the success hold, R `sparse_reward`). An episode first
+        within tolerance at step j, and staying, returns this times gamma^(j-1); a
+        value's curriculum (MEGA's cutoff, VDS's range) reads steps to the goal off it."""
+        if self.reward_type == "dense":
+            raise ValueError("a dense reward's return does not count steps to the goal")
+        H = self.success_hold
+        if self.reward_type == "hold":
+            return self.sparse_reward * gamma ** (H - 1)
+        return self.sparse_reward * (1.0 - gamma**H) / (1.0 - gamma)
+
     # -------------------------------------------------------------------- brax API
     def reset(self, rng: jax.Array) -> State:
         """Initial state with a goal from the baseline sampler."""

@@ -7,19 +7,26 @@ standardised by its own mean and std (+1e-4); it is both the points of a Gaussia
 kernel density estimate (bandwidth h on the standardised goals) and the pool the
 candidates come from. At an episode start, M candidates are drawn from that pool and
 scored by their KDE log-density. The agent's value of each, Q(s0, pi(s0, g), g), is
-mapped to mrl's units, where each step before the goal is paid -1, so a value is minus
-the discounted steps to the goal: our agents are paid R once, at success, so
-Q = R gamma^(k-1) and q = (gamma Q / R - 1) / (1 - gamma) (exact for the "hold" reward).
-Candidates with q below the cutoff are dropped; the goal is the least dense of the
-rest, or the candidate of highest value when none is left (mrl's scores: a dropped
-candidate's score is -1e-8 q, above every kept one's).
+mapped to mrl's units, where each step before the one that reaches the goal is paid -1
+and that one 0, so a goal first reached at step j is worth -(1 - gamma^(j-1)) /
+(1 - gamma). Our agents are paid R at success (after the success hold H) or at every
+step within tolerance, so an episode within tolerance from step j on returns
+Q = V1 gamma^(j-1), V1 the return of one within tolerance from its first step
+(`GoalEnv.arrival_value`), and q = (Q / V1 - 1) / (1 - gamma): exact where the agent
+stays within tolerance once it arrives. Under SAC, Q is the soft value (it includes
+the entropy bonus, which mrl's DDPG/TD3 critics do not), so q is shifted by the
+discounted bonus while the temperature is high. Candidates with q below the cutoff are
+dropped; the goal is the least dense of the rest, or the candidate of highest value
+when none is left (mrl's scores: a dropped candidate's score is -1e-8 q, above every
+kept one's).
 
 The cutoff adapts to the success rate of the last `cutoff_window` episodes, checked at
 each proposal once the window is full: at or above `success_high` it moves down by
 `cutoff_step` (more goals kept), but not below the lowest candidate value seen nor the
 floor -(1 - r^(0.8 T)) / (1 - r) (r = min(gamma, 0.99), T the episode length); at or
 below `success_low` it moves up, not above `initial_cutoff`; each move empties the
-window. Before the first refit, goals come from the env's goal distribution.
+window. The cutoff starts at the larger of `initial_cutoff` and the floor. Before the
+first refit, goals come from the env's goal distribution and the cutoff stays put.
 
 The P-point pool replaces mrl's draw from the whole replay at each proposal (a proposal
 sees no replay here): a uniform draw from a uniform sample of the replay, redrawn at
@@ -71,10 +78,11 @@ def kde_log_density(x: jax.Array, points: jax.Array, bandwidth: jax.Array) -> ja
             - 0.5 * G * jnp.log(2 * jnp.pi * bandwidth**2))
 
 
-def steps_value(q: jax.Array, gamma: jax.Array, reward: float) -> jax.Array:
-    """An agent value Q = R gamma^(k-1) (paid R at success) in mrl's units, where every
-    step before the goal is paid -1: -(1 - gamma^k) / (1 - gamma)."""
-    return (gamma * q / reward - 1.0) / (1.0 - gamma)
+def steps_value(q: jax.Array, gamma: jax.Array, arrival_value: jax.Array) -> jax.Array:
+    """An agent value Q = V1 gamma^(j-1) (the goal first within tolerance at step j;
+    V1 = `arrival_value`) in mrl's units, where each step before the one reaching the
+    goal is paid -1: -(1 - gamma^(j-1)) / (1 - gamma)."""
+    return (q / arrival_value - 1.0) / (1.0 - gamma)
 
 
 def cutoff_floor(gamma: jax.Array, episode_length: int) -> jax.Array:
@@ -130,7 +138,7 @@ class MEGACurriculum(Curriculum):
         return MEGAState(
             points=jnp.zeros((c.kde_samples, G), jnp.float32),
             mean=jnp.zeros((G,), jnp.float32), std=jnp.ones((G,), jnp.float32),
-            fitted=jnp.zeros((), bool), cutoff=initial,
+            fitted=jnp.zeros((), bool), cutoff=jnp.maximum(initial, floor),
             min_cutoff=jnp.maximum(initial, floor),
             outcomes=jnp.zeros((c.cutoff_window,), jnp.float32),
             outcome_count=jnp.zeros((), jnp.int32))
@@ -150,8 +158,9 @@ class MEGACurriculum(Curriculum):
                                       (state.points - state.mean) / state.std,
                                       hp["mega"]["bandwidth"])
         obs = jnp.broadcast_to(s0, (M,) + s0.shape)
-        value = steps_value(agent.value(obs, goals, agent.policy(obs, goals)),
-                            hp[self.agent]["gamma"], self.env.sparse_reward)
+        gamma = hp[self.agent]["gamma"]
+        value = steps_value(agent.value(obs, goals, agent.policy(obs, goals)), gamma,
+                            self.env.arrival_value(gamma))
         return {"goals": goals, "log_density": log_density, "value": value,
                 "fallback": self.env.sample_goal_for(fallback_key, s0)}
 
@@ -159,8 +168,8 @@ class MEGACurriculum(Curriculum):
         c, log_density, value = self.config, prepared["log_density"], prepared["value"]
         cutoff = state.cutoff
         if c.use_cutoff:
-            W = c.cutoff_window
-            full = state.outcome_count >= W
+            # before the first refit the candidates are placeholders: nothing adapts
+            full = state.fitted & (state.outcome_count >= c.cutoff_window)
             floor = cutoff_floor(hp[self.agent]["gamma"], self.env.episode_length)
             min_cutoff = jnp.where(full, jnp.maximum(floor, jnp.minimum(
                 jnp.min(value), state.min_cutoff)), state.min_cutoff)

@@ -8,8 +8,12 @@ member on its own replay minibatch (HER-relabelled for a `her_ratio` share, thro
 the agent's deterministic policy for the next action and the agent's gamma, then its
 Polyak target Q'_n. At an episode start, M candidates are drawn from the env's goal
 distribution, a_i = pi(s0, g_i), and the disagreement is the standard deviation over
-members of Q_n(s0, a_i, g_i); the goal is drawn with probability proportional to it
-(uniform when the disagreements sum to about 0, as the authors' sampler does).
+members of Q_n(s0, a_i, g_i), each prediction first clipped to the range of returns
+[0, V1] (V1 = `GoalEnv.arrival_value`, the return of an episode within tolerance from
+its first step; the authors clip to their rewards' [-1 / (1 - gamma), 0]; no clip under
+a dense reward); the goal is drawn with probability proportional to it (uniform when
+the disagreements sum to about 0, as the authors' sampler does). Before the ensemble's
+first update (the agent's warm-up) goals come from the env's goal distribution.
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ class VDSState(NamedTuple):
     params: Any
     target_params: Any
     opt: Any
+    #: whether the ensemble has been updated (before, goals are the env's)
+    learned: jax.Array  # bool
 
 
 def disagreement(values: jax.Array) -> jax.Array:
@@ -85,7 +91,7 @@ class VDSCurriculum(Curriculum):
         keys = jax.random.split(key, self.config.ensemble_size)
         params = jax.vmap(lambda k: self.network.init(k, x, a))(keys)
         opt = jax.vmap(adam_init, in_axes=(0, None))(params, hp["vds"]["learning_rate"])
-        return VDSState(params, params, opt)
+        return VDSState(params, params, opt, jnp.zeros((), bool))
 
     def diagnostics_template(self):
         zero = jnp.zeros((), jnp.float32)
@@ -101,11 +107,13 @@ class VDSCurriculum(Curriculum):
         obs = jnp.broadcast_to(s0, (M,) + s0.shape)
         values = self.values(state.params, jnp.concatenate([obs, goals], axis=-1),
                              agent.policy(obs, goals))
+        if self.env.reward_type != "dense":
+            values = jnp.clip(values, 0.0, self.env.arrival_value(hp[self.agent]["gamma"]))
         return {"goals": goals, "disagreement": disagreement(values)}
 
     def choose(self, state, prepared, key, hp):
         spread = prepared["disagreement"]
-        p = sampling_probabilities(spread)
+        p = jnp.where(state.learned, sampling_probabilities(spread), 1.0 / spread.shape[0])
         index = jax.random.categorical(key, jnp.log(p))
         # relative to uniform: 1 for a uniform draw, M for a certain one
         info = {"chosen_disagreement": spread[index], "mean_disagreement": jnp.mean(spread),
@@ -141,5 +149,5 @@ class VDSCurriculum(Curriculum):
 
         params, target, opt, loss, q = jax.vmap(member_step)(
             state.params, state.target_params, state.opt, batches, next_action)
-        return VDSState(params, target, opt), {"ensemble_loss": jnp.mean(loss),
+        return VDSState(params, target, opt, jnp.ones((), bool)), {"ensemble_loss": jnp.mean(loss),
                                                "ensemble_q": jnp.mean(q)}

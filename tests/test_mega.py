@@ -53,12 +53,28 @@ def test_choice_is_the_least_dense_viable_candidate_else_the_most_valuable():
     assert int(mega.choose_index(log_density, value, jnp.float32(-jnp.inf))) == 3
 
 
-def test_value_in_steps_and_the_cutoff_floor():
-    gamma, reward = 0.98, 2.5
-    for k in (1, 3, 40):
-        q = reward * gamma ** (k - 1)  # paid once, k steps away
-        np.testing.assert_allclose(float(mega.steps_value(jnp.float32(q), gamma, reward)),
-                                   -(1 - gamma**k) / (1 - gamma), rtol=1e-4)
+def discounted(rewards, gamma):
+    return sum(r * gamma**t for t, r in enumerate(rewards))
+
+
+@pytest.mark.parametrize("reward_type, hold", [("hold", 1), ("hold", 10), ("per_step", 1),
+                                               ("per_step", 11)])
+def test_value_in_steps_and_the_cutoff_floor(reward_type, hold):
+    """An episode first within tolerance at step j, staying until its hold completes
+    (where it ends): its return under our rewards, mapped to mrl's units, is the return
+    of mrl's rewards (-1 at each step before the one that reaches the goal, 0 there)."""
+    gamma, R = 0.98, 2.5
+    env = envs.make("dc_motor", reward=reward_type, success_hold=hold, sparse_reward=R)
+    for j in (1, 3, 40):
+        within = [t >= j for t in range(1, j + hold)]  # steps 1 .. success
+        ours = [R * w if reward_type == "per_step" else 0.0 for w in within]
+        if reward_type == "hold":
+            ours[-1] = R
+        theirs = [-1.0] * (j - 1) + [0.0]
+        q = mega.steps_value(jnp.float32(discounted(ours, gamma)), gamma,
+                             env.arrival_value(gamma))
+        np.testing.assert_allclose(float(q), discounted(theirs, gamma), rtol=1e-4,
+                                   atol=1e-4)
     np.testing.assert_allclose(float(mega.cutoff_floor(jnp.float32(0.995), 50)),
                                -(1 - 0.99**40) / 0.01, rtol=1e-5)
 
@@ -108,6 +124,24 @@ def test_the_cutoff_moves_after_a_full_window_and_the_window_restarts():
     assert float(info["cutoff"]) == -4.0 and int(state.outcome_count) == 0
     assert float(goal[0]) == pytest.approx(0.2)  # -3.5 is now viable and rarer
     assert float(info["viable"]) == pytest.approx(2 / 3)
+
+
+def test_the_cutoff_waits_for_the_first_refit_and_starts_above_its_floor():
+    env, cur, hp = curriculum_of("dc_motor", cutoff_window=2, num_candidates=2)
+    state = cur.init(jax.random.key(0), hp)
+    prepared = {"goals": jnp.zeros((2, 1)), "log_density": jnp.zeros(2),
+                "value": jnp.array([-500.0, -600.0]), "fallback": jnp.array([0.9])}
+    for _ in range(4):
+        state = cur.update(state, jnp.bool_(True), hp)
+    state, goal, _ = cur.choose(state, prepared, None, hp)
+    # unfitted: the env's goal, and neither the cutoff nor its lowest value moved
+    assert float(goal[0]) == pytest.approx(0.9)
+    assert float(state.cutoff) == -3.0 and float(state.min_cutoff) == -3.0
+    # an initial_cutoff below the floor (-80 at gamma 0.99, 200 steps): the floor
+    hp_low = {**hp, "mega": {**hp["mega"], "initial_cutoff": jnp.float32(-200.0)}}
+    floor = float(mega.cutoff_floor(hp["sac"]["gamma"], env.episode_length))
+    assert float(cur.init(jax.random.key(0), hp_low).cutoff) == pytest.approx(
+        max(-200.0, floor))
 
 
 def filled_replay(env, goals):

@@ -40,9 +40,17 @@ def test_choices_follow_the_probabilities():
     spread = jnp.array([0.1, 0.0, 0.3, 0.6])
     prepared = {"goals": jnp.arange(4.0)[:, None], "disagreement": spread}
     n = 20000
-    goals, info = jax.jit(jax.vmap(lambda k: cur.choose((), prepared, k, hp)[1:]))(
-        jax.random.split(jax.random.key(0), n))
-    counts = np.bincount(np.asarray(goals[:, 0]).astype(int), minlength=4)
+    state = cur.init(jax.random.key(0), hp)._replace(learned=jnp.ones((), bool))
+
+    def counted(state):
+        goals, info = jax.jit(jax.vmap(lambda k: cur.choose(state, prepared, k, hp)[1:]))(
+            jax.random.split(jax.random.key(0), n))
+        return goals, info, np.bincount(np.asarray(goals[:, 0]).astype(int), minlength=4)
+
+    # before the ensemble's first update: uniform
+    _, _, counts = counted(state._replace(learned=jnp.zeros((), bool)))
+    np.testing.assert_allclose(counts / n, 0.25, atol=4 * np.sqrt(0.25 / n))
+    goals, info, counts = counted(state)
     expected = np.array([0.1, 0.0, 0.3, 0.6])
     assert counts[1] == 0
     np.testing.assert_allclose(counts / n, expected, atol=4 * np.sqrt(0.25 / n))
@@ -79,6 +87,23 @@ def test_ensemble_learns_its_td_targets():
     myopic = {**hp, "sac": {**hp["sac"], "gamma": jnp.float32(0.0)}}
     failure = replay._replace(reward=jnp.zeros((T, 1)), terminal=jnp.zeros((T, 1)))
     np.testing.assert_allclose(np.asarray(jax.jit(trained)(failure, myopic)), 0.0, atol=0.1)
+
+
+@pytest.mark.parametrize("reward_type", ["hold", "per_step"])
+def test_disagreement_counts_only_values_a_return_can_take(reward_type):
+    """Members predicting outside [0, the return of an episode within tolerance from its
+    first step] disagree only as far as their predictions clipped to it do."""
+    env, cur, hp = curriculum_of("dc_motor", "vds.num_candidates=3",
+                                 f"env_options.reward={reward_type}")
+    top = float(env.arrival_value(hp["sac"]["gamma"]))
+    predictions = jnp.array([[-5.0, 0.2 * top, 3 * top], [0.0, 0.6 * top, top + 1.0]])
+    cur.values = lambda params, x, actions: predictions  # the members' predictions [N, M]
+    agent = AgentView(lambda obs, goals: jnp.zeros((*obs.shape[:-1], env.action_size)), None)
+    spread = cur.prepare(cur.init(jax.random.key(0), hp), jax.random.key(1),
+                         jnp.zeros(int(env.observation_size)), agent, hp)["disagreement"]
+    clipped = np.clip(np.asarray(predictions), 0.0, top)
+    np.testing.assert_allclose(np.asarray(spread), np.std(clipped, axis=0), rtol=1e-5)
+    assert float(spread[0]) == 0.0 and float(spread[2]) == 0.0
 
 
 @pytest.mark.parametrize("env_name", ["dc_motor", "point_maze/u"])
