@@ -134,12 +134,11 @@ class MEGACurriculum(Curriculum):
     def init(self, key, hp):
         c, G = self.config, self.env.goal_size
         floor = cutoff_floor(hp[self.agent]["gamma"], self.env.episode_length)
-        initial = jnp.asarray(hp["mega"]["initial_cutoff"], jnp.float32)
+        start = jnp.maximum(jnp.asarray(hp["mega"]["initial_cutoff"], jnp.float32), floor)
         return MEGAState(
             points=jnp.zeros((c.kde_samples, G), jnp.float32),
             mean=jnp.zeros((G,), jnp.float32), std=jnp.ones((G,), jnp.float32),
-            fitted=jnp.zeros((), bool), cutoff=jnp.maximum(initial, floor),
-            min_cutoff=jnp.maximum(initial, floor),
+            fitted=jnp.zeros((), bool), cutoff=start, min_cutoff=start,
             outcomes=jnp.zeros((c.cutoff_window,), jnp.float32),
             outcome_count=jnp.zeros((), jnp.int32))
 

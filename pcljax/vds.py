@@ -149,5 +149,5 @@ class VDSCurriculum(Curriculum):
 
         params, target, opt, loss, q = jax.vmap(member_step)(
             state.params, state.target_params, state.opt, batches, next_action)
-        return VDSState(params, target, opt, jnp.ones((), bool)), {"ensemble_loss": jnp.mean(loss),
-                                               "ensemble_q": jnp.mean(q)}
+        metrics = {"ensemble_loss": jnp.mean(loss), "ensemble_q": jnp.mean(q)}
+        return VDSState(params, target, opt, jnp.ones((), bool)), metrics
