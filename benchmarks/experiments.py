@@ -11,6 +11,7 @@ beside the paper's numbers.
 95% stratified-bootstrap intervals of the final coverage and of the mean coverage over
 all evaluations, the best 3 of N seeds, the first step each seed reached 0.5, P(experiment
 > the uniform curriculum of its task) and P(PCL > each other curriculum of its task);
+per task, its experiments ranked by mean coverage with the intervals that exclude 0.5;
 and for PCL runs, how well the MDN's score told success from failure (`pcljax.stats`;
 the `stats` extra).
 
@@ -46,7 +47,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pcljax.stats import first_reach
+from pcljax.stats import Estimate, first_reach
 
 #: the paper's experiments in its order: (packaged config, group of the report)
 EXPERIMENTS = {
@@ -246,10 +247,11 @@ def uniform_of(name: str) -> str:
                 if group == EXPERIMENTS[name] and n.endswith("-uniform"))
 
 
-def common_span(a: Pooled, b: Pooled) -> tuple[int, np.ndarray, np.ndarray]:
-    """(last step, coverage [N, seeds] of a, of b) over the evaluations both reached."""
-    length = min(len(a.steps), len(b.steps))
-    return int(a.steps[length - 1]), a.coverage[:length], b.coverage[:length]
+def common_span(*experiments: Pooled) -> tuple[int, list[np.ndarray]]:
+    """(last step, each experiment's coverage [N, seeds]) over the evaluations all of
+    them reached."""
+    length = min(len(e.steps) for e in experiments)
+    return int(experiments[0].steps[length - 1]), [e.coverage[:length] for e in experiments]
 
 
 def is_pcl(name: str) -> bool:
@@ -257,12 +259,36 @@ def is_pcl(name: str) -> bool:
     return "-pcl" in name
 
 
+class Comparisons:
+    """P(X > Y) of pairs of pooled experiments over the evaluations both reached, on
+    final coverage and on mean coverage over all evaluations; each pair is bootstrapped
+    once however many tables show it."""
+
+    def __init__(self, experiments: dict[str, Pooled]):
+        self.experiments, self.done = experiments, {}
+
+    def __call__(self, name: str, other: str) -> tuple[int, Estimate, Estimate]:
+        """(up to step, P(name > other) on final coverage, on mean coverage)."""
+        from pcljax import stats
+
+        if (name, other) not in self.done:
+            step, (x, y) = common_span(self.experiments[name], self.experiments[other])
+            self.done[name, other] = (step, *stats.improvement(x, y))
+        return self.done[name, other]
+
+    def row(self, name: str, other: str) -> str:
+        """A markdown row of P(`name` > `other`)."""
+        step, final, area = self(name, other)
+        return f"| {EXPERIMENTS[name]} | {name} | {other} | {step // 1000}k | {final} | {area} |"
+
+
 def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
     """Markdown: per experiment, final coverage over seeds with 95% intervals and best 3
     of N, the mean coverage over all evaluations (the area under the curve: who learns
     earlier) likewise, and the first step each seed reached `REACH_LEVEL`; then, on both
     final and mean coverage, P(experiment > its task's uniform curriculum) and, for each
-    other curriculum X of a task with PCL experiments, P(PCL > X)."""
+    other curriculum X of a task with PCL experiments, P(PCL > X); then each task's
+    `ranking`."""
     from pcljax import stats
 
     lines = ["| task | experiment | seeds | steps | mean [95% CI] | IQM [95% CI] | best 3 of N "
@@ -273,21 +299,21 @@ def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
         summary = stats.curve_summary(experiment.steps, experiment.coverage, REACH_LEVEL)
         best = stats.best_of(experiment.coverage[-1])
         reach = " / ".join("-" if s is None else f"{s // 1000}k" for s in summary.reach)
-        median = summary.median_reach
         lines.append(
             f"| {EXPERIMENTS[name]} | {name} | {experiment.coverage.shape[1]} | "
             f"{int(experiment.steps[-1]) // 1000}k | {summary.final_mean} | "
             f"{summary.final_iqm} | "
             f"{' / '.join(f'{c:.2f}' for c in best)} (mean {best.mean():.3f}) | "
             f"{PAPER[name]} | {summary.area_mean} | {summary.area_iqm} | {reach} "
-            f"({'never' if np.isinf(median) else f'{int(median) // 1000}k'}) |")
+            f"({median_step(summary)}) |")
+    compare = Comparisons(experiments)
     pairs = [(name, uniform_of(name)) for name in experiments
              if not name.endswith("-uniform") and uniform_of(name) in experiments]
     if pairs:
         lines += ["", "| task | experiment | vs | up to step | P(experiment > uniform) "
                   "[95% CI]: final coverage | mean coverage over all evaluations |",
                   "| --- | --- | --- | --- | --- | --- |"]
-        lines += [comparison_row(experiments, name, baseline) for name, baseline in pairs]
+        lines += [compare.row(name, baseline) for name, baseline in pairs]
     rivals = [(pcl, other) for pcl in experiments if is_pcl(pcl) for other in experiments
               if EXPERIMENTS[other] == EXPERIMENTS[pcl] and not is_pcl(other)
               and not other.endswith("-uniform")]
@@ -295,18 +321,64 @@ def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
         lines += ["", "| task | PCL experiment | vs | up to step | P(PCL > other curriculum) "
                   "[95% CI]: final coverage | mean coverage over all evaluations |",
                   "| --- | --- | --- | --- | --- | --- |"]
-        lines += [comparison_row(experiments, pcl, other) for pcl, other in rivals]
+        lines += [compare.row(pcl, other) for pcl, other in rivals]
+    for group in dict.fromkeys(EXPERIMENTS[name] for name in experiments):
+        task = [name for name in experiments if EXPERIMENTS[name] == group]
+        if len(task) >= 2:
+            lines += ["", *ranking(task, compare)]
     return lines
 
 
-def comparison_row(experiments: dict[str, Pooled], name: str, other: str) -> str:
-    """A markdown row of P(`name` > `other`) on final and on mean coverage, over the
-    evaluations both reached."""
+def median_step(summary) -> str:
+    """The median first step at the summary's level, as `50k` or `never`."""
+    median = summary.median_reach
+    return "never" if np.isinf(median) else f"{int(median) // 1000}k"
+
+
+def ranking(task: list[str], compare: Comparisons) -> list[str]:
+    """Markdown: one task's experiments ranked by the point estimate of their mean
+    coverage over the evaluations all of them reached, with the final coverage, the
+    median first step at `REACH_LEVEL`, P(X > uniform) and P(each PCL experiment > X);
+    then, plainly, which of those comparisons' 95% intervals exclude 0.5."""
     from pcljax import stats
 
-    step, x, y = common_span(experiments[name], experiments[other])
-    final, area = stats.improvement(x, y)
-    return f"| {EXPERIMENTS[name]} | {name} | {other} | {step // 1000}k | {final} | {area} |"
+    step, curves = common_span(*(compare.experiments[name] for name in task))
+    steps = compare.experiments[task[0]].steps[:len(curves[0])]
+    summaries = {name: stats.curve_summary(steps, coverage, REACH_LEVEL)
+                 for name, coverage in zip(task, curves, strict=True)}
+    order = sorted(task, key=lambda name: -summaries[name].area_mean.value)
+    uniform = uniform_of(task[0])
+    # (the other side of each column's comparison, whether the row's experiment is X)
+    columns = [(uniform, True, "X > uniform")] if uniform in task else []
+    columns += [(pcl, False, f"{pcl} > X") for pcl in task if is_pcl(pcl)]
+    lines = [f"{EXPERIMENTS[task[0]]}, ranked by the point estimate of the mean coverage "
+             f"over the evaluations up to {step // 1000}k (the order alone is no finding):",
+             "", "| rank | experiment | mean coverage over evaluations [95% CI] | final "
+             f"coverage [95% CI] | first step >= {REACH_LEVEL}, median | "
+             + " | ".join(f"P({label}): mean coverage / final" for *_, label in columns) + " |",
+             "| --- " * (5 + len(columns)) + "|"]
+    tested, supported = set(), []
+    for rank, name in enumerate(order, 1):
+        cells = []
+        for other, row_is_x, _ in columns:
+            if other == name:
+                cells.append("-")
+                continue
+            x, y = (name, other) if row_is_x else (other, name)
+            _, final, area = compare(x, y)
+            cells.append(f"{area} / {final}")
+            for measure, estimate in (("mean coverage", area), ("final coverage", final)):
+                if {(x, y, measure), (y, x, measure)} & tested:
+                    continue
+                tested.add((x, y, measure))
+                if not estimate.low <= 0.5 <= estimate.high:
+                    supported.append(f"P({x} > {y}) on {measure} {estimate}")
+        summary = summaries[name]
+        lines.append(f"| {rank} | {name} | {summary.area_mean} | {summary.final_mean} | "
+                     f"{median_step(summary)} | " + " | ".join(cells) + " |")
+    return lines + ["", f"Of these {len(tested)} comparisons, the intervals that exclude 0.5 "
+                    "(at 95% each, about one in twenty does by chance): "
+                    + ("; ".join(supported) if supported else "none") + "."]
 
 
 def signal_table(experiments: dict[str, Pooled]) -> list[str]:
