@@ -136,7 +136,8 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
                     agent: str = "sac", curricula: tuple[str, ...] = TIMED_CURRICULA) -> list:
     """Time, FLOPs and fraction of the matmul peak of the agent's update and one acting
     step (per env), and of each curriculum's goal proposal ("<curriculum>_proposal") and
-    model update ("<curriculum>_learn", on the fresh run's replay), each at
+    model update ("<curriculum>_learn", on the fresh run's replay) and any other call it
+    schedules ("<curriculum>_<method>"), each at
     `config_name` on `env` (one run)."""
     config, trainer, run, hp = _one_run(env, "uniform", overrides(config_name, agent))
     agent = trainer.agent
@@ -187,7 +188,8 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
 
 def curriculum_calls(env: str, config_name: str, agent: str, curriculum: str) -> list:
     """(name, call(curriculum state, key), its first argument, whether it carries its
-    state on) of `curriculum`'s goal proposal and, if it has a model, of its `learn`."""
+    state on) of `curriculum`'s goal proposal and of each of its scheduled calls
+    (`learn` where it has a model)."""
     _, trainer, run, hp = _one_run(env, curriculum, overrides(config_name, agent, curriculum))
     cur, view = trainer.curriculum, agent_view(trainer.agent, run.agent)
     s0 = run.env_state.obs[0]
@@ -197,13 +199,14 @@ def curriculum_calls(env: str, config_name: str, agent: str, curriculum: str) ->
         start = s0 + 1e-3 * jax.random.normal(key, s0.shape)
         return cur.propose(state, key, start, view, hp)[1]
 
-    def learn(state, key):
-        return cur.learn(state, key, run.replay, view, hp)[0]
+    def scheduled(method):
+        def call(state, key):
+            return getattr(cur, method)(state, key, run.replay, view, hp)[0]
+        return call
 
-    calls = [(f"{curriculum}_proposal", proposal, run.curriculum, False)]
-    if cur.learn_every is not None:
-        calls.append((f"{curriculum}_learn", learn, run.curriculum, True))
-    return calls
+    return [(f"{curriculum}_proposal", proposal, run.curriculum, False)] + [
+        (f"{curriculum}_{method}", scheduled(method), run.curriculum, True)
+        for method in cur.scheduled()]
 
 
 def flops_per_env_step(components: list, loop: dict) -> float:
@@ -217,8 +220,11 @@ def flops_per_env_step(components: list, loop: dict) -> float:
     curriculum = loop["curriculum"]
     if f"{curriculum}_proposal" in by_name:
         flops += by_name[f"{curriculum}_proposal"] / every["episode_length"]
-    if f"{curriculum}_learn" in by_name:
-        flops += by_name[f"{curriculum}_learn"] / every["learn_every"]
+    # result files before `curriculum_calls` list `learn_every` alone
+    calls = every.get("curriculum_calls", {"learn": every["learn_every"]})
+    for method, period in calls.items():
+        if f"{curriculum}_{method}" in by_name and period:
+            flops += by_name[f"{curriculum}_{method}"] / period
     return flops
 
 
@@ -324,5 +330,6 @@ def loop_throughput(env: str, curriculum: str, config_name: str, seeds: int,
                          "gradient_steps": trainer.settings.gradient_steps,
                          "mdn_train_every": config.pcl.mdn.train_every,
                          "learn_every": trainer.curriculum.learn_every,
+                         "curriculum_calls": trainer.curriculum.scheduled(),
                          "num_envs": config.num_envs,
                          "episode_length": trainer.env.episode_length}}

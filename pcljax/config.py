@@ -286,6 +286,7 @@ class PCLConfig:
 
 
 MEGA_CUTOFF = Condition(lambda c: c.mega.use_cutoff, "mega.use_cutoff")
+MEGA_OMEGA = Condition(lambda c: c.mega.omega, "mega.omega")
 
 
 @dataclass(frozen=True)
@@ -325,6 +326,17 @@ class MEGAConfig:
     success_high: float = traced(0.7, MEGA_CUTOFF)
     #: episodes between moves of the cutoff (curiosity.py successes_deque maxlen 10)
     cutoff_window: int = 10
+    #: OMEGA (train_mega.py --transition_to_dg; curiosity.py CuriosityAlphaMixtureModule):
+    #: keep the env's goal with probability alpha unless its value is below the cutoff,
+    #: alpha = 1 / max(omega_beta + an estimate of KL(env goals || achieved goals), 1)
+    omega: bool = False
+    #: env steps (per run) between estimates of alpha; None: 100 refits (the module's
+    #: optimize_every=100, counted in optimisation steps, at each of which mrl refits)
+    omega_every: int | None = None
+    #: env goals whose KDE and log-densities estimate the KL (num_samples = 1000)
+    omega_samples: int = 1000
+    #: the KL's offset (curiosity_beta, default -3)
+    omega_beta: float = traced(-3.0, MEGA_OMEGA)
 
     def check(self) -> None:
         """Refuse values that cannot run."""
@@ -341,6 +353,12 @@ class MEGAConfig:
                 f"({self.success_high}) must satisfy 0 <= low <= high <= 1")
         require(self.cutoff_window > 0,
                 f"mega.cutoff_window must be > 0, got {self.cutoff_window}")
+        require(self.omega_every is None or self.omega_every > 0,
+                f"mega.omega_every must be > 0 (unset: 100 refits), got {self.omega_every}")
+        require(self.omega_samples > 0,
+                f"mega.omega_samples must be > 0, got {self.omega_samples}")
+        require(self.omega or self.omega_every is None,
+                "mega.omega_every has no effect without mega.omega=true")
 
 
 @dataclass(frozen=True)

@@ -16,9 +16,11 @@ episode that ended; then a proposal for each of those envs, in two parts:
 `propose` is the two in a row (on two keys split from its own). A curriculum that
 learns a model of the agent trains it in `learn(state, key, replay, agent, hp)`
 (`replay` the run's `ReplayState`, `agent` its `AgentView`), which the trainer calls
-every `learn_every` env steps (None: never), once the agent learns. All are pure and
-jit-able; `state` is any pytree, and `hp` all traced hyperparameters by section
-(`hp["pcl"]`, the agent's `hp[config.agent]`).
+every `learn_every` env steps (None: never), once the agent learns; rarer work of its
+own (MEGA's OMEGA mixing weight) goes in further methods of `learn`'s signature that
+`scheduled` names with their periods. All are pure and jit-able; `state` is any pytree,
+and `hp` all traced hyperparameters by section (`hp["pcl"]`, the agent's
+`hp[config.agent]`).
 
 To add a curriculum: one file whose class subclasses `Curriculum` under
 `@register("name")`, and its module in the `CURRICULA` line below.
@@ -99,6 +101,16 @@ class Curriculum:
     def learn(self, state: Any, key: jax.Array, replay: Any, agent: AgentView,
               hp: dict) -> tuple[Any, dict]:
         return state, {}
+
+    def scheduled(self) -> dict[str, int]:
+        """The curriculum's scheduled calls: method name -> env steps (per seed) between
+        calls, each method of `learn`'s signature; `learn` every `learn_every`."""
+        return {} if self.learn_every is None else {"learn": self.learn_every}
+
+    def call_group(self, method: str) -> str:
+        """The update group (and metrics prefix) of scheduled method `method`: the
+        curriculum's name for `learn`, `<name>_<method>` for the others."""
+        return self.name if method == "learn" else f"{self.name}_{method}"
 
     def diagnostics_template(self) -> dict:
         """Zeros of the diagnostics `propose` returns (fixes the pytree structure)."""

@@ -30,7 +30,20 @@ first refit, goals come from the env's goal distribution and the cutoff stays pu
 
 The P-point pool replaces mrl's draw from the whole replay at each proposal (a proposal
 sees no replay here): a uniform draw from a uniform sample of the replay, redrawn at
-every refit. OMEGA (mrl's --transition_to_dg) is not implemented.
+every refit.
+
+OMEGA (`mega.omega`; mrl's --transition_to_dg) moves from MEGA's goals to the env's as
+the achieved goals come to cover them: the episode keeps the env's goal with
+probability alpha, unless its value is below the cutoff, else takes MEGA's. Every
+`omega_every` env steps (`mix`, a scheduled call of its own: mrl's every 100
+optimisation steps), D goals d_i are drawn from the env's goal distribution and
+standardised as the achieved goals are; with a Gaussian KDE of the d_i themselves
+(log p_dg) and the achieved goals' KDE (log p_ag), both of bandwidth h,
+alpha = 1 / max(beta + mean_i [log p_dg(d_i) - log p_ag(d_i)], 1), an estimate of
+1 / (1 + KL(env goals || achieved goals)) at beta = -1 (mrl's beta -3). mrl draws the
+d_i from the replay's record of the env's goals, which the env's distribution samples
+afresh here (`GoalEnv.sample_goal`, without the clearance from one episode's start);
+alpha is 0 (MEGA's goals) until the first estimate after the first refit.
 """
 
 from __future__ import annotations
@@ -50,6 +63,9 @@ from pcljax.curriculum import Curriculum, register
 STD_FLOOR = 1e-4
 #: the cutoff's floor is the value of a goal this share of an episode away (mrl)
 FLOOR_HORIZON = 0.8
+#: OMEGA's default period in refits (curiosity.py CuriosityAlphaMixtureModule
+#: optimize_every=100, in mrl's optimisation steps, each one a refit of its KDE)
+OMEGA_REFITS = 100
 
 
 class MEGAState(NamedTuple):
@@ -65,6 +81,8 @@ class MEGAState(NamedTuple):
     #: outcomes since the cutoff last moved (a ring of `cutoff_window`)
     outcomes: jax.Array  # [W]
     outcome_count: jax.Array  # int32
+    #: OMEGA's probability of keeping the env's goal (0 without OMEGA)
+    alpha: jax.Array
 
 
 # ------------------------------------------------------------ pure building blocks
@@ -91,6 +109,16 @@ def cutoff_floor(gamma: jax.Array, episode_length: int) -> jax.Array:
     return -(1.0 - r ** (FLOOR_HORIZON * episode_length)) / (1.0 - r)
 
 
+def mixing_weight(env_goals: jax.Array, achieved: jax.Array, bandwidth: jax.Array,
+                  beta: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """OMEGA's alpha = 1 / max(beta + D, 1) and D = mean_i [log p_dg(d_i) -
+    log p_ag(d_i)], from env goals d_i [D, G] (p_dg: their own KDE) and the achieved
+    goals [P, G] (p_ag: their KDE), both standardised alike."""
+    divergence = jnp.mean(kde_log_density(env_goals, env_goals, bandwidth)
+                          - kde_log_density(env_goals, achieved, bandwidth))
+    return 1.0 / jnp.maximum(beta + divergence, 1.0), divergence
+
+
 def choose_index(log_density: jax.Array, value: jax.Array, cutoff: jax.Array) -> jax.Array:
     """The least dense candidate whose value reaches the cutoff; the candidate of
     highest value when none does."""
@@ -115,12 +143,15 @@ def adapt_cutoff(cutoff: jax.Array, min_cutoff: jax.Array, success_rate: jax.Arr
 # ----------------------------------------------------------------- the curriculum
 @register("mega")
 class MEGACurriculum(Curriculum):
-    def __init__(self, env: GoalEnv, config: MEGAConfig, agent: str, learn_every: int):
+    def __init__(self, env: GoalEnv, config: MEGAConfig, agent: str, learn_every: int,
+                 omega_every: int | None = None):
         super().__init__(env)
         self.config = config
         #: the config section of the agent (its gamma sets the cutoff's units)
         self.agent = agent
         self.learn_every = learn_every
+        #: env steps between OMEGA's estimates of alpha (None: no OMEGA)
+        self.omega_every = omega_every
         if config.use_cutoff and env.reward_type == "dense":
             raise ConfigError("mega.use_cutoff reads the agent's value as steps to the goal, "
                               "which a dense reward does not give: set mega.use_cutoff=false "
@@ -128,8 +159,16 @@ class MEGACurriculum(Curriculum):
 
     @classmethod
     def from_config(cls, config: TrainConfig, env: GoalEnv) -> MEGACurriculum:
-        every = config.mega.refit_every or getattr(config, config.agent).train_every
-        return cls(env, config.mega, config.agent, every)
+        m = config.mega
+        every = m.refit_every or getattr(config, config.agent).train_every
+        return cls(env, m, config.agent, every,
+                   (m.omega_every or OMEGA_REFITS * every) if m.omega else None)
+
+    def scheduled(self):
+        calls = super().scheduled()
+        if self.omega_every is not None:
+            calls["mix"] = self.omega_every
+        return calls
 
     def init(self, key, hp):
         c, G = self.config, self.env.goal_size
@@ -140,28 +179,33 @@ class MEGACurriculum(Curriculum):
             mean=jnp.zeros((G,), jnp.float32), std=jnp.ones((G,), jnp.float32),
             fitted=jnp.zeros((), bool), cutoff=start, min_cutoff=start,
             outcomes=jnp.zeros((c.cutoff_window,), jnp.float32),
-            outcome_count=jnp.zeros((), jnp.int32))
+            outcome_count=jnp.zeros((), jnp.int32), alpha=jnp.zeros((), jnp.float32))
 
     def diagnostics_template(self):
         zero = jnp.zeros((), jnp.float32)
         return {"cutoff": zero, "viable": zero, "chosen_log_density": zero,
-                "chosen_value": zero, "proposed_by_model": zero}
+                "chosen_value": zero, "proposed_by_model": zero,
+                **({"kept_env_goal": zero} if self.omega_every is not None else {})}
 
     def prepare(self, state, key, s0, agent, hp):
         """Candidates from the pool, their KDE log-densities and values (mrl's units),
-        and the env's goal for before the first refit."""
-        pick_key, fallback_key = jax.random.split(key)
+        and the env's goal (before the first refit, and OMEGA's) with its value."""
+        pick_key, env_key = jax.random.split(key)
         M = self.config.num_candidates
         goals = state.points[jax.random.randint(pick_key, (M,), 0, state.points.shape[0])]
         log_density = kde_log_density((goals - state.mean) / state.std,
                                       (state.points - state.mean) / state.std,
                                       hp["mega"]["bandwidth"])
-        obs = jnp.broadcast_to(s0, (M,) + s0.shape)
+        env_goal = self.env.sample_goal_for(env_key, s0)
+        omega = self.omega_every is not None
+        scored = jnp.concatenate([goals, env_goal[None]]) if omega else goals
+        obs = jnp.broadcast_to(s0, (scored.shape[0],) + s0.shape)
         gamma = hp[self.agent]["gamma"]
-        value = steps_value(agent.value(obs, goals, agent.policy(obs, goals)), gamma,
+        value = steps_value(agent.value(obs, scored, agent.policy(obs, scored)), gamma,
                             self.env.arrival_value(gamma))
-        return {"goals": goals, "log_density": log_density, "value": value,
-                "fallback": self.env.sample_goal_for(fallback_key, s0)}
+        prepared = {"goals": goals, "log_density": log_density, "value": value[:M],
+                    "env_goal": env_goal}
+        return {**prepared, "env_value": value[M]} if omega else prepared
 
     def choose(self, state, prepared, key, hp):
         c, log_density, value = self.config, prepared["log_density"], prepared["value"]
@@ -180,13 +224,19 @@ class MEGACurriculum(Curriculum):
         else:
             cutoff = jnp.full((), -jnp.inf)
         index = choose_index(log_density, value, cutoff)
-        goal = jnp.where(state.fitted, prepared["goals"][index], prepared["fallback"])
+        keep = jnp.zeros((), bool)
+        if self.omega_every is not None:  # the env's goal with probability alpha, if viable
+            keep = (jax.random.uniform(key) < state.alpha) & (prepared["env_value"] >= cutoff)
+        by_model = state.fitted & ~keep
+        goal = jnp.where(by_model, prepared["goals"][index], prepared["env_goal"])
         nan = jnp.full((), jnp.nan)
         info = {"cutoff": state.cutoff if c.use_cutoff else nan,
                 "viable": jnp.where(state.fitted, jnp.mean(value >= cutoff), nan),
-                "chosen_log_density": jnp.where(state.fitted, log_density[index], nan),
-                "chosen_value": jnp.where(state.fitted, value[index], nan),
-                "proposed_by_model": state.fitted.astype(jnp.float32)}
+                "chosen_log_density": jnp.where(by_model, log_density[index], nan),
+                "chosen_value": jnp.where(by_model, value[index], nan),
+                "proposed_by_model": by_model.astype(jnp.float32)}
+        if self.omega_every is not None:
+            info["kept_env_goal"] = jnp.where(state.fitted, keep.astype(jnp.float32), nan)
         return state, goal, info
 
     def update(self, state, success, hp):
@@ -202,3 +252,13 @@ class MEGACurriculum(Curriculum):
         state = state._replace(points=points, mean=jnp.mean(points, axis=0), std=std,
                                fitted=jnp.ones((), bool))
         return state, {"achieved_std": jnp.mean(std)}
+
+    def mix(self, state, key, replay, agent, hp):
+        """OMEGA's alpha re-estimated from `omega_samples` fresh env goals (after the
+        first refit; until then it stays 0)."""
+        goals = jax.vmap(self.env.sample_goal)(jax.random.split(key, self.config.omega_samples))
+        alpha, divergence = mixing_weight((goals - state.mean) / state.std,
+                                          (state.points - state.mean) / state.std,
+                                          hp["mega"]["bandwidth"], hp["mega"]["omega_beta"])
+        state = state._replace(alpha=jnp.where(state.fitted, alpha, state.alpha))
+        return state, {"alpha": state.alpha, "divergence": divergence}

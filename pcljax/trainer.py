@@ -84,10 +84,13 @@ class Trainer:
         #: loop iterations between the calls of each update group: the agent's, and the
         #: curriculum model's (named after the curriculum) where it has one
         self.periods = {self.agent.name: agent_period}
-        model_updates = 0
-        if self.curriculum.learn_every is not None:
-            self.periods[self.curriculum.name], model_updates = schedule(
-                self.curriculum.learn_every, E, "curriculum learn_every")
+        #: per scheduled curriculum method, its update group and calls per loop call
+        self.curriculum_calls, model_updates = {}, {}
+        for method, every in self.curriculum.scheduled().items():
+            group = self.curriculum.call_group(method)
+            self.curriculum_calls[group] = method
+            self.periods[group], model_updates[method] = schedule(
+                every, E, f"curriculum {method} every")
         self.updates = Updates(
             env, self.agent, self.curriculum, settings.batch_size,
             agent_updates * settings.gradient_steps, model_updates,
@@ -192,8 +195,9 @@ class Trainer:
         def learning(state):
             return state.env_steps >= self.learning_starts
 
-        calls = {self.agent.name: call(self.updates.agent_call),
-                 self.curriculum.name: call(self.updates.model_call)}
+        calls = {self.agent.name: call(self.updates.agent_call)}
+        for group, method in self.curriculum_calls.items():
+            calls[group] = call(self.updates.model_call(method))
         return {group: sched.Periodic(period, calls[group], learning)
                 for group, period in self.periods.items()}
 

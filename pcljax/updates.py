@@ -1,8 +1,10 @@
 """The scheduled updates of a batch of runs: the agent's (on replay minibatches) and the
-curriculum model's (`Curriculum.learn`), each one call of several updates."""
+curriculum's (`Curriculum.learn` and any other method `Curriculum.scheduled` names),
+each one call of several updates."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,9 +29,9 @@ class Updates:
     agent: Agent
     curriculum: Curriculum
     batch_size: int
-    #: agent updates per call, and curriculum `learn` calls per call
+    #: agent updates per call, and per scheduled curriculum method its calls per call
     agent_updates: int
-    model_updates: int
+    model_updates: dict
     #: whether HER's relabelling is compiled in (any run of the batch relabels)
     use_her: bool
     #: the agent updates of a batch's runs go one run after another (`execution.in_turn`)
@@ -63,21 +65,28 @@ class Updates:
         agent_state, metrics = self.update_agents(runs, update_key, hp)
         return runs._replace(agent=agent_state), metrics
 
-    def model_call(self, runs: RunState, hp: dict) -> tuple[RunState, dict]:
-        """The curriculum model's call: `model_updates` `learn`s per run, metrics their
-        means."""
-        def per_run(run, key, hp):
-            agent = agent_view(self.agent, run.agent)
+    def model_call(self, method: str) -> Callable[[RunState, dict], tuple[RunState, dict]]:
+        """The call of the curriculum's scheduled `method` (`learn` or another that
+        `Curriculum.scheduled` names): its `model_updates[method]` calls per run,
+        metrics their means."""
+        function = getattr(self.curriculum, method)
 
-            def one(cur, _, key):
-                return self.curriculum.learn(cur, key, run.replay, agent, hp)
+        def call(runs: RunState, hp: dict) -> tuple[RunState, dict]:
+            def per_run(run, key, hp):
+                agent = agent_view(self.agent, run.agent)
 
-            cur, metrics = scan_with_keys(one, run.curriculum, None, key, self.model_updates)
-            return cur, jax.tree.map(jnp.mean, metrics)
+                def one(cur, _, key):
+                    return function(cur, key, run.replay, agent, hp)
 
-        runs, (key,) = split_run_keys(runs, 1)
-        cur, metrics = jax.vmap(per_run)(runs, key, hp)
-        return runs._replace(curriculum=cur), metrics
+                cur, metrics = scan_with_keys(one, run.curriculum, None, key,
+                                              self.model_updates[method])
+                return cur, jax.tree.map(jnp.mean, metrics)
+
+            runs, (key,) = split_run_keys(runs, 1)
+            cur, metrics = jax.vmap(per_run)(runs, key, hp)
+            return runs._replace(curriculum=cur), metrics
+
+        return call
 
     def redraw(self, exploration: Any, actor_params: Any, keys: jax.Array) -> Any:
         """New behaviour noise of every run, drawn from its policy (`keys`: one per run)."""

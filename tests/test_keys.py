@@ -20,6 +20,9 @@ CASES = {
     # the curricula the field compares against (MEGA's value cutoff and KDE, VDS's
     # ensemble), with Gaussian exploration and the deterministic evaluation
     "mega": ["curriculum=mega"],
+    # and its OMEGA estimate, a scheduled call of its own
+    "mega-omega": ["curriculum=mega", "mega.omega=true", "mega.omega_every=50",
+                   "mega.omega_samples=32", "mega.kde_samples=64"],
     "vds": ["curriculum=vds"],
 }
 
@@ -39,6 +42,8 @@ def test_training_and_evaluation_reuse_no_key(tiny_overrides, case):
         state, summary = chunk(state, stack_hyperparameters(config), 200 // config.num_envs)
     assert int(state.env_steps) == 200 and np.isfinite(summary["coverage"]).all()
     assert int(state.runs.agent.updates[0]) > 0  # the agent's updates ran
+    if "mega.omega=true" in CASES[case]:  # and OMEGA's estimates, after the first refit
+        assert np.all(np.asarray(summary["mega_mix/alpha"]) > 0)
 
 
 def test_the_checker_catches_a_key_used_and_split():

@@ -10,9 +10,11 @@ import scipy.stats
 import envs
 from pcljax import mega
 from pcljax import replay as rb
+from pcljax.config import ConfigError
 from pcljax.config_files import resolve
 from pcljax.curriculum import AgentView, make_curriculum
 from pcljax.traced import hyperparameters
+from pcljax.trainer import make_train
 
 
 def whitened(rng, n, d):
@@ -112,7 +114,7 @@ def test_the_cutoff_moves_after_a_full_window_and_the_window_restarts():
     state = cur.init(jax.random.key(0), hp)._replace(fitted=jnp.ones((), bool))
     prepared = {"goals": jnp.array([[0.1], [0.2], [0.3]]),
                 "log_density": jnp.array([0.0, -1.0, -2.0]),
-                "value": jnp.array([-2.0, -3.5, -50.0]), "fallback": jnp.array([0.9])}
+                "value": jnp.array([-2.0, -3.5, -50.0]), "env_goal": jnp.array([0.9])}
     for _ in range(3):
         state = cur.update(state, jnp.bool_(True), hp)
     state, goal, info = cur.choose(state, prepared, None, hp)
@@ -130,7 +132,7 @@ def test_the_cutoff_waits_for_the_first_refit_and_starts_above_its_floor():
     env, cur, hp = curriculum_of("dc_motor", cutoff_window=2, num_candidates=2)
     state = cur.init(jax.random.key(0), hp)
     prepared = {"goals": jnp.zeros((2, 1)), "log_density": jnp.zeros(2),
-                "value": jnp.array([-500.0, -600.0]), "fallback": jnp.array([0.9])}
+                "value": jnp.array([-500.0, -600.0]), "env_goal": jnp.array([0.9])}
     for _ in range(4):
         state = cur.update(state, jnp.bool_(True), hp)
     state, goal, _ = cur.choose(state, prepared, None, hp)
@@ -169,3 +171,87 @@ def test_goals_are_achieved_goals_in_free_maze_cells():
         assert bool(jnp.all(env.is_free(jnp.asarray(goals))))
     pool = np.asarray(achieved)
     assert np.min(np.abs(after[:, None] - pool[None]).max(-1), axis=1).max() < 1e-6
+
+
+@pytest.mark.parametrize("beta", [-3.0, 0.0])
+def test_omegas_mixing_weight_matches_scipy_kdes(beta):
+    """alpha = 1 / max(beta + mean log p_dg(d) - mean log p_ag(d), 1), both densities
+    scipy's Gaussian KDE (kernel covariance h^2 I on points of covariance I), as mrl's
+    sklearn KDEs of the same bandwidth on standardised goals."""
+    rng = np.random.default_rng(0)
+    h = 0.3
+    env_goals = whitened(rng, 50, 2)
+    achieved = whitened(rng, 70, 2) + np.array([1.5, 0.0])  # covariance I, shifted away
+    log_dg = scipy.stats.gaussian_kde(env_goals.T, bw_method=h).logpdf(env_goals.T)
+    log_ag = scipy.stats.gaussian_kde(achieved.T, bw_method=h).logpdf(env_goals.T)
+    divergence = np.mean(log_dg - log_ag)
+    alpha, got = mega.mixing_weight(jnp.asarray(env_goals, jnp.float32),
+                                    jnp.asarray(achieved, jnp.float32), jnp.float32(h),
+                                    jnp.float32(beta))
+    np.testing.assert_allclose(float(got), divergence, rtol=1e-4)
+    np.testing.assert_allclose(float(alpha), 1 / max(beta + divergence, 1), rtol=1e-4)
+    # achieved goals that are the env goals themselves: no divergence, alpha 1
+    same, _ = mega.mixing_weight(*(jnp.asarray(env_goals, jnp.float32),) * 2, jnp.float32(h),
+                                 jnp.float32(beta))
+    assert float(same) == 1.0
+
+
+def test_omega_keeps_the_env_goal_with_probability_alpha_when_it_is_viable():
+    _, cur, hp = curriculum_of("dc_motor", num_candidates=2, omega="true")
+    state = cur.init(jax.random.key(0), hp)._replace(fitted=jnp.ones((), bool),
+                                                     alpha=jnp.float32(0.3))
+    prepared = {"goals": jnp.array([[0.1], [0.2]]), "log_density": jnp.array([0.0, -1.0]),
+                "value": jnp.array([-1.0, -2.0]), "env_goal": jnp.array([0.9])}
+
+    def kept(state, env_value, n=4000):
+        p = {**prepared, "env_value": jnp.float32(env_value)}
+        goals, info = jax.vmap(lambda k: cur.choose(state, p, k, hp)[1:])(
+            jax.random.split(jax.random.key(1), n))
+        env = np.isclose(np.asarray(goals)[:, 0], 0.9)
+        np.testing.assert_array_equal(env, np.asarray(info["kept_env_goal"]) == 1)
+        # otherwise MEGA's choice: the least dense viable candidate
+        assert np.allclose(np.asarray(goals)[~env, 0], 0.2)
+        return env.mean()
+
+    # within the cutoff (-3): kept in 30% of 4000 draws (4 standard deviations: 0.029)
+    assert abs(kept(state, -2.5) - 0.3) < 0.029
+    assert kept(state, -3.5) == 0.0  # below the cutoff: never
+    assert kept(state._replace(alpha=jnp.float32(1.0)), -2.5) == 1.0
+    # before the first refit: always the env's goal, and not counted as kept by OMEGA
+    _, goal, info = cur.choose(state._replace(fitted=jnp.zeros((), bool)),
+                               {**prepared, "env_value": jnp.float32(-50.0)},
+                               jax.random.key(2), hp)
+    assert float(goal[0]) == pytest.approx(0.9) and np.isnan(float(info["kept_env_goal"]))
+
+
+def test_omegas_alpha_rises_as_the_achieved_goals_cover_the_env_goals():
+    """On the DC motor (goals uniform on [goal_low, goal_high]): achieved goals spread
+    over the whole goal space give alpha 1 (the env's goals), achieved goals at one end
+    a small alpha; before the first refit `mix` leaves alpha at 0."""
+    env, cur, hp = curriculum_of("dc_motor", kde_samples=500, omega="true", omega_samples=400)
+    agent = view(lambda obs, goals, actions: jnp.zeros(obs.shape[0]))
+    state = cur.init(jax.random.key(0), hp)
+    unfitted, metrics = cur.mix(state, jax.random.key(1), None, agent, hp)
+    assert float(unfitted.alpha) == 0.0
+    low, high = float(env.goal_low[0]), float(env.goal_high[0])
+    spread = jnp.linspace(low, high, 500)[:, None]
+    corner = low + 0.05 * (high - low) * jnp.linspace(0, 1, 500)[:, None]
+    alphas = {}
+    for name, achieved in (("spread", spread), ("corner", corner)):
+        fitted, _ = cur.learn(state, jax.random.key(2), filled_replay(env, achieved), agent, hp)
+        mixed, metrics = cur.mix(fitted, jax.random.key(3), None, agent, hp)
+        alphas[name] = float(mixed.alpha)
+        assert float(metrics["alpha"]) == alphas[name]
+    assert alphas["spread"] == 1.0 and alphas["corner"] < 0.1, alphas
+
+
+def test_omegas_estimate_has_a_schedule_of_its_own():
+    config = resolve(env="dc_motor", curriculum="mega", overrides=[
+        "mega.omega=true", "sac.train_every=2"])
+    trainer = make_train(config)
+    # 100 refits of 2 env steps (one env): 200 iterations
+    assert trainer.update_periods() == {"sac": 2, "mega": 2, "mega_mix": 200}
+    with pytest.raises(ConfigError, match="mega.omega_every has no effect without"):
+        resolve(curriculum="mega", overrides=["mega.omega_every=10"])
+    with pytest.raises(ConfigError, match="mega.omega_samples must be > 0"):
+        resolve(curriculum="mega", overrides=["mega.omega=true", "mega.omega_samples=0"])

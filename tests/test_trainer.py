@@ -309,6 +309,29 @@ def test_rare_work_stays_under_real_branches(tiny_overrides, curriculum):
             assert "cond" in context, context
 
 
+def shaped(jaxpr, size, context=()):
+    """The enclosing control-flow primitives of every equation of a jaxpr with an output
+    that has an axis of `size`."""
+    for eqn in jaxpr.eqns:
+        if any(size in getattr(v.aval, "shape", ()) for v in eqn.outvars):
+            yield context
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            yield from shaped(sub, size, (*context, eqn.primitive.name))
+
+
+def test_omegas_estimate_stays_under_a_real_branch(tiny_overrides):
+    """MEGA's OMEGA estimate (its 43 env goals' KDEs, no matmul) runs only under its
+    scheduled call's cond: no equation of that size sits outside one."""
+    config = resolve(overrides=tiny_overrides + [
+        "num_envs=2", "mega.kde_samples=41", "mega.num_candidates=37", "mega.omega=true",
+        "mega.omega_samples=43"], curriculum="mega", seeds=3)
+    trainer = make_train(config)
+    hp = stack_hyperparameters(config)
+    state = jax.eval_shape(trainer.init, run_keys(config), hp)
+    contexts = list(shaped(jax.make_jaxpr(trainer.iteration)(state, hp).jaxpr, 43))
+    assert contexts and all("cond" in context for context in contexts), contexts
+
+
 @pytest.mark.parametrize("sac_every, model_every, num_envs, levels", [
     (14, 4, 1, ((14, ("sac",)), (4, ("pcl",)), (1, ()))),  # the paper's
     (4, 8, 2, ((4, ("pcl",)), (2, ("sac",)), (1, ()))),  # 2 envs: 2 and 4 iterations
