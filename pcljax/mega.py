@@ -39,8 +39,9 @@ probability alpha, unless its value is below the cutoff, else takes MEGA's. Ever
 optimisation steps), D goals d_i are drawn from the env's goal distribution and
 standardised as the achieved goals are; with a Gaussian KDE of the d_i themselves
 (log p_dg) and the achieved goals' KDE (log p_ag), both of bandwidth h,
-alpha = 1 / max(beta + mean_i [log p_dg(d_i) - log p_ag(d_i)], 1), an estimate of
-1 / (1 + KL(env goals || achieved goals)) at beta = -1 (mrl's beta -3). mrl draws the
+alpha = 1 / max(beta + mean_i [log p_dg(d_i) - log p_ag(d_i)], 1): with the mean an
+estimate of KL(env goals || achieved goals), 1 / (1 + KL) at beta = 1; mrl's beta of -3
+gives alpha = 1 (only the env's goals) once the estimate is below 4. mrl draws the
 d_i from the replay's record of the env's goals, which the env's distribution samples
 afresh here (`GoalEnv.sample_goal`, without the clearance from one episode's start);
 alpha is 0 (MEGA's goals) until the first estimate after the first refit.
