@@ -406,7 +406,8 @@ def test_to_toml_writes_every_set_value_and_names_the_unset(name):
     assert tomllib.loads(text) == data
     if name is None:
         assert unset == ["sac.target_entropy", "sac.gsde_redraw_every", "pcl.box_half_width",
-                         "mega.refit_every", "vds.hidden", "vds.train_every"]
+                         "mega.refit_every", "mega.omega_every", "vds.hidden",
+                         "vds.train_every"]
     header = f"# unset, so the default applies: {', '.join(unset)}" if unset else "env = "
     assert text.startswith(header)
 
