@@ -91,6 +91,10 @@ PAPER = {
 }
 #: the coverage whose first evaluated step the comparison of curricula reports
 REACH_LEVEL = 0.5
+#: the fewest seeds a side for the ranking to name the differences its intervals support:
+#: with fewer, a percentile bootstrap's interval collapses (2 seeds a side that all rank
+#: one way give P = 0 [0, 0])
+VERDICT_SEEDS = 5
 RECORD = "experiment.json"
 
 
@@ -376,6 +380,10 @@ def ranking(task: list[str], compare: Comparisons) -> list[str]:
         summary = summaries[name]
         lines.append(f"| {rank} | {name} | {summary.area_mean} | {summary.final_mean} | "
                      f"{median_step(summary)} | " + " | ".join(cells) + " |")
+    fewest = min(compare.experiments[name].coverage.shape[1] for name in task)
+    if fewest < VERDICT_SEEDS:
+        return lines + ["", f"No difference named: {fewest} seeds of an experiment are too "
+                        f"few for its bootstrap intervals (at least {VERDICT_SEEDS} a side)."]
     return lines + ["", f"Of these {len(tested)} comparisons, the intervals that exclude 0.5 "
                     "(at 95% each, about one in twenty does by chance): "
                     + ("; ".join(supported) if supported else "none") + "."]

@@ -162,20 +162,25 @@ def test_pooling_refuses_a_seed_twice_and_other_configs(tmp_path):
 def test_the_ranking_orders_a_task_by_mean_coverage_and_names_the_supported_differences(
         tmp_path):
     pytest.importorskip("rliable")
-    seeds = [0, 1, 2, 3]
-    fake_run(tmp_path / "defaults" / "dc_motor-uniform", seeds, [[0.1, 0.1, 0.2, 0.2]] * 2)
-    fake_run(tmp_path / "defaults" / "dc_motor-pcl", seeds, [[0.8, 0.9, 0.8, 0.9]] * 2)
-    fake_run(tmp_path / "defaults" / "dc_motor-mega", seeds, [[0.1, 0.2, 0.2, 0.3]] * 2,
+    seeds = [0, 1, 2, 3, 4]
+    fake_run(tmp_path / "defaults" / "dc_motor-uniform", seeds, [[0.1, 0.1, 0.2, 0.2, 0.15]] * 2)
+    fake_run(tmp_path / "defaults" / "dc_motor-pcl", seeds, [[0.8, 0.9, 0.8, 0.9, 0.85]] * 2)
+    fake_run(tmp_path / "defaults" / "dc_motor-mega", seeds, [[0.1, 0.2, 0.2, 0.3, 0.2]] * 2,
              curriculum="mega")
     text = experiments.report(tmp_path, None)
     table = text.split("ranked by")[1]
     rows = [line.split(" | ")[:2] for line in table.splitlines()
             if line[:3] in ("| 1", "| 2", "| 3")]
     assert rows == [["| 1", "dc_motor-pcl"], ["| 2", "dc_motor-mega"], ["| 3", "dc_motor-uniform"]]
-    # MEGA beats uniform in 11 of 16 pairs (ties count half): level at 4 seeds a side
-    assert "| 2 | dc_motor-mega | 0.200 [" in table and f"| {11 / 16:.3f} [" in table
+    # MEGA (0.1, 0.2, 0.2, 0.3, 0.2) beats uniform (0.1, 0.1, 0.2, 0.2, 0.15) in 18 of
+    # 25 pairs (ties count half): level at 5 seeds a side
+    assert "| 2 | dc_motor-mega | 0.200 [" in table and f"| {18 / 25:.3f} [" in table
     verdict = table.split("Of these 6 comparisons")[1]
     for pair in ("dc_motor-pcl > dc_motor-uniform", "dc_motor-pcl > dc_motor-mega"):
         for measure in ("mean coverage", "final coverage"):
             assert f"P({pair}) on {measure} 1.000 [1.000, 1.000]" in verdict
     assert "dc_motor-mega > dc_motor-uniform" not in verdict
+    # with fewer seeds than VERDICT_SEEDS a side, no difference is named
+    fake_run(tmp_path / "few" / "defaults" / "dc_motor-uniform", [0, 1], [[0.1, 0.2]] * 2)
+    fake_run(tmp_path / "few" / "defaults" / "dc_motor-pcl", [0, 1], [[0.8, 0.9]] * 2)
+    assert "No difference named: 2 seeds" in experiments.report(tmp_path / "few", None)
