@@ -91,9 +91,10 @@ PAPER = {
 }
 #: the coverage whose first evaluated step the comparison of curricula reports
 REACH_LEVEL = 0.5
-#: the fewest seeds a side for the ranking to name the differences its intervals support:
-#: with fewer, a percentile bootstrap's interval collapses (2 seeds a side that all rank
-#: one way give P = 0 [0, 0])
+#: the fewest seeds a side for the ranking to name a difference its interval supports:
+#: with fewer, the percentile bootstrap's interval collapses onto chance orderings (2
+#: seeds a side ranked all one way, 1 time in 3 between equals, give P = 1 [1, 1] or
+#: 0 [0, 0]; at 5 a side, 1 time in 126)
 VERDICT_SEEDS = 5
 RECORD = "experiment.json"
 
@@ -264,21 +265,24 @@ def is_pcl(name: str) -> bool:
 
 
 class Comparisons:
-    """P(X > Y) of pairs of pooled experiments over the evaluations both reached, on
-    final coverage and on mean coverage over all evaluations; each pair is bootstrapped
-    once however many tables show it."""
+    """P(X > Y) of pairs of pooled experiments, on final coverage and on mean coverage
+    over the evaluations both reached (or the first `length`); each ordered pair and span
+    is bootstrapped once however many tables show it."""
 
     def __init__(self, experiments: dict[str, Pooled]):
         self.experiments, self.done = experiments, {}
 
-    def __call__(self, name: str, other: str) -> tuple[int, Estimate, Estimate]:
+    def __call__(self, name: str, other: str,
+                 length: int | None = None) -> tuple[int, Estimate, Estimate]:
         """(up to step, P(name > other) on final coverage, on mean coverage)."""
         from pcljax import stats
 
-        if (name, other) not in self.done:
+        if (name, other, length) not in self.done:
             step, (x, y) = common_span(self.experiments[name], self.experiments[other])
-            self.done[name, other] = (step, *stats.improvement(x, y))
-        return self.done[name, other]
+            if length is not None:
+                step, x, y = int(self.experiments[name].steps[length - 1]), x[:length], y[:length]
+            self.done[name, other, length] = (step, *stats.improvement(x, y))
+        return self.done[name, other, length]
 
     def row(self, name: str, other: str) -> str:
         """A markdown row of P(`name` > `other`)."""
@@ -361,7 +365,7 @@ def ranking(task: list[str], compare: Comparisons) -> list[str]:
              f"coverage [95% CI] | first step >= {REACH_LEVEL}, median | "
              + " | ".join(f"P({label}): mean coverage / final" for *_, label in columns) + " |",
              "| --- " * (5 + len(columns)) + "|"]
-    tested, supported = set(), []
+    tested, supported, too_few = set(), [], set()
     for rank, name in enumerate(order, 1):
         cells = []
         for other, row_is_x, _ in columns:
@@ -369,23 +373,24 @@ def ranking(task: list[str], compare: Comparisons) -> list[str]:
                 cells.append("-")
                 continue
             x, y = (name, other) if row_is_x else (other, name)
-            _, final, area = compare(x, y)
+            _, final, area = compare(x, y, len(steps))
             cells.append(f"{area} / {final}")
+            few = min(compare.experiments[n].coverage.shape[1] for n in (x, y)) < VERDICT_SEEDS
             for measure, estimate in (("mean coverage", area), ("final coverage", final)):
                 if {(x, y, measure), (y, x, measure)} & tested:
                     continue
                 tested.add((x, y, measure))
-                if not estimate.low <= 0.5 <= estimate.high:
+                if few:
+                    too_few.add(frozenset((x, y)))
+                elif not estimate.low <= 0.5 <= estimate.high:
                     supported.append(f"P({x} > {y}) on {measure} {estimate}")
         summary = summaries[name]
         lines.append(f"| {rank} | {name} | {summary.area_mean} | {summary.final_mean} | "
                      f"{median_step(summary)} | " + " | ".join(cells) + " |")
-    fewest = min(compare.experiments[name].coverage.shape[1] for name in task)
-    if fewest < VERDICT_SEEDS:
-        return lines + ["", f"No difference named: {fewest} seeds of an experiment are too "
-                        f"few for its bootstrap intervals (at least {VERDICT_SEEDS} a side)."]
-    return lines + ["", f"Of these {len(tested)} comparisons, the intervals that exclude 0.5 "
-                    "(at 95% each, about one in twenty does by chance): "
+    skipped = (f" ({2 * len(too_few)} of them not judged: fewer than {VERDICT_SEEDS} seeds "
+               "a side)") if too_few else ""
+    return lines + ["", f"Of these {len(tested)} comparisons{skipped}, the intervals that "
+                    "exclude 0.5 (at 95% each, about one in twenty does by chance): "
                     + ("; ".join(supported) if supported else "none") + "."]
 
 

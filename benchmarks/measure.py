@@ -221,7 +221,7 @@ def flops_per_env_step(components: list, loop: dict) -> float:
     if f"{curriculum}_proposal" in by_name:
         flops += by_name[f"{curriculum}_proposal"] / every["episode_length"]
     # result files before `curriculum_calls` list `learn_every` alone
-    calls = every.get("curriculum_calls", {"learn": every["learn_every"]})
+    calls = every.get("curriculum_calls") or {"learn": every.get("learn_every")}
     for method, period in calls.items():
         if f"{curriculum}_{method}" in by_name and period:
             flops += by_name[f"{curriculum}_{method}"] / period

@@ -330,8 +330,9 @@ class MEGAConfig:
     #: keep the env's goal with probability alpha unless its value is below the cutoff,
     #: alpha = 1 / max(omega_beta + an estimate of KL(env goals || achieved goals), 1)
     omega: bool = False
-    #: env steps (per run) between estimates of alpha; None: 100 refits (the module's
-    #: optimize_every=100, counted in optimisation steps, at each of which mrl refits)
+    #: env steps (per run) between estimates of alpha, a multiple of the refit period;
+    #: None: 100 refits (the module's optimize_every=100, counted in optimisation steps,
+    #: at each of which mrl refits)
     omega_every: int | None = None
     #: env goals whose KDE and log-densities estimate the KL (num_samples = 1000)
     omega_samples: int = 1000

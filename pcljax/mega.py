@@ -35,8 +35,10 @@ every refit.
 OMEGA (`mega.omega`; mrl's --transition_to_dg) moves from MEGA's goals to the env's as
 the achieved goals come to cover them: the episode keeps the env's goal with
 probability alpha, unless its value is below the cutoff, else takes MEGA's. Every
-`omega_every` env steps (`mix`, a scheduled call of its own: mrl's every 100
-optimisation steps), D goals d_i are drawn from the env's goal distribution and
+`omega_every` env steps (`omega`, a scheduled call of its own; by default 100 refits,
+mrl's every 100 optimisation steps while `refit_every` is unset, and like every
+scheduled call from the agent's first update on), D goals d_i are drawn from the env's
+goal distribution and
 standardised as the achieved goals are; with a Gaussian KDE of the d_i themselves
 (log p_dg) and the achieved goals' KDE (log p_ag), both of bandwidth h,
 alpha = 1 / max(beta + mean_i [log p_dg(d_i) - log p_ag(d_i)], 1): with the mean an
@@ -82,8 +84,9 @@ class MEGAState(NamedTuple):
     #: outcomes since the cutoff last moved (a ring of `cutoff_window`)
     outcomes: jax.Array  # [W]
     outcome_count: jax.Array  # int32
-    #: OMEGA's probability of keeping the env's goal (0 without OMEGA)
-    alpha: jax.Array
+    #: OMEGA's probability of keeping the env's goal (None without OMEGA, so a MEGA
+    #: state keeps its structure)
+    alpha: jax.Array | None
 
 
 # ------------------------------------------------------------ pure building blocks
@@ -162,13 +165,16 @@ class MEGACurriculum(Curriculum):
     def from_config(cls, config: TrainConfig, env: GoalEnv) -> MEGACurriculum:
         m = config.mega
         every = m.refit_every or getattr(config, config.agent).train_every
-        return cls(env, m, config.agent, every,
-                   (m.omega_every or OMEGA_REFITS * every) if m.omega else None)
+        omega_every = (m.omega_every or OMEGA_REFITS * every) if m.omega else None
+        if omega_every is not None and omega_every % every:
+            raise ConfigError(f"mega.omega_every ({omega_every}) must be a multiple of the "
+                              f"refit period ({every} env steps), so a refit comes first")
+        return cls(env, m, config.agent, every, omega_every)
 
     def scheduled(self):
         calls = super().scheduled()
         if self.omega_every is not None:
-            calls["mix"] = self.omega_every
+            calls["omega"] = self.omega_every
         return calls
 
     def init(self, key, hp):
@@ -180,7 +186,8 @@ class MEGACurriculum(Curriculum):
             mean=jnp.zeros((G,), jnp.float32), std=jnp.ones((G,), jnp.float32),
             fitted=jnp.zeros((), bool), cutoff=start, min_cutoff=start,
             outcomes=jnp.zeros((c.cutoff_window,), jnp.float32),
-            outcome_count=jnp.zeros((), jnp.int32), alpha=jnp.zeros((), jnp.float32))
+            outcome_count=jnp.zeros((), jnp.int32),
+            alpha=None if self.omega_every is None else jnp.zeros((), jnp.float32))
 
     def diagnostics_template(self):
         zero = jnp.zeros((), jnp.float32)
@@ -254,9 +261,9 @@ class MEGACurriculum(Curriculum):
                                fitted=jnp.ones((), bool))
         return state, {"achieved_std": jnp.mean(std)}
 
-    def mix(self, state, key, replay, agent, hp):
+    def omega(self, state, key, replay, agent, hp):
         """OMEGA's alpha re-estimated from `omega_samples` fresh env goals (after the
-        first refit; until then it stays 0)."""
+        first refit, which its period, a multiple of the refit's, never runs before)."""
         goals = jax.vmap(self.env.sample_goal)(jax.random.split(key, self.config.omega_samples))
         alpha, divergence = mixing_weight((goals - state.mean) / state.std,
                                           (state.points - state.mean) / state.std,

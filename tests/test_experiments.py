@@ -183,4 +183,6 @@ def test_the_ranking_orders_a_task_by_mean_coverage_and_names_the_supported_diff
     # with fewer seeds than VERDICT_SEEDS a side, no difference is named
     fake_run(tmp_path / "few" / "defaults" / "dc_motor-uniform", [0, 1], [[0.1, 0.2]] * 2)
     fake_run(tmp_path / "few" / "defaults" / "dc_motor-pcl", [0, 1], [[0.8, 0.9]] * 2)
-    assert "No difference named: 2 seeds" in experiments.report(tmp_path / "few", None)
+    few = experiments.report(tmp_path / "few", None).split("ranked by")[1]
+    assert "Of these 2 comparisons (2 of them not judged: fewer than 5 seeds a side)" in few
+    assert few.rstrip().endswith("by chance): none.")

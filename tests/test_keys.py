@@ -43,7 +43,7 @@ def test_training_and_evaluation_reuse_no_key(tiny_overrides, case):
     assert int(state.env_steps) == 200 and np.isfinite(summary["coverage"]).all()
     assert int(state.runs.agent.updates[0]) > 0  # the agent's updates ran
     if "mega.omega=true" in CASES[case]:  # and OMEGA's estimates, after the first refit
-        assert np.all(np.asarray(summary["mega_mix/alpha"]) > 0)
+        assert np.all(np.asarray(summary["mega_omega/alpha"]) > 0)
 
 
 def test_the_checker_catches_a_key_used_and_split():

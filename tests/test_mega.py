@@ -227,21 +227,33 @@ def test_omega_keeps_the_env_goal_with_probability_alpha_when_it_is_viable():
 def test_omegas_alpha_rises_as_the_achieved_goals_cover_the_env_goals():
     """On the DC motor (goals uniform on [goal_low, goal_high]): achieved goals spread
     over the whole goal space give alpha 1 (the env's goals), achieved goals at one end
-    a small alpha; before the first refit `mix` leaves alpha at 0."""
+    a small alpha; the divergence is scipy's on goals standardised by hand by the
+    refit's sample; before the first refit alpha stays 0."""
     env, cur, hp = curriculum_of("dc_motor", kde_samples=500, omega="true", omega_samples=400)
     agent = view(lambda obs, goals, actions: jnp.zeros(obs.shape[0]))
     state = cur.init(jax.random.key(0), hp)
-    unfitted, metrics = cur.mix(state, jax.random.key(1), None, agent, hp)
+    unfitted, metrics = cur.omega(state, jax.random.key(1), None, agent, hp)
     assert float(unfitted.alpha) == 0.0
     low, high = float(env.goal_low[0]), float(env.goal_high[0])
     spread = jnp.linspace(low, high, 500)[:, None]
     corner = low + 0.05 * (high - low) * jnp.linspace(0, 1, 500)[:, None]
+    h = float(hp["mega"]["bandwidth"])
+    # the env goals `omega` draws: one per key split from its own
+    env_goals = np.asarray(jax.vmap(env.sample_goal)(jax.random.split(jax.random.key(3), 400)))
     alphas = {}
     for name, achieved in (("spread", spread), ("corner", corner)):
         fitted, _ = cur.learn(state, jax.random.key(2), filled_replay(env, achieved), agent, hp)
-        mixed, metrics = cur.mix(fitted, jax.random.key(3), None, agent, hp)
+        mixed, metrics = cur.omega(fitted, jax.random.key(3), None, agent, hp)
         alphas[name] = float(mixed.alpha)
         assert float(metrics["alpha"]) == alphas[name]
+        sample = np.asarray(fitted.points, float)[:, 0]
+        mean, std = sample.mean(), sample.std() + 1e-4
+        d, a = (env_goals[:, 0] - mean) / std, (sample - mean) / std
+        # scipy's kernel std is bw times the data's (ddof 1): bw = h / std(data)
+        log_dg = scipy.stats.gaussian_kde(d, bw_method=h / d.std(ddof=1)).logpdf(d)
+        log_ag = scipy.stats.gaussian_kde(a, bw_method=h / a.std(ddof=1)).logpdf(d)
+        np.testing.assert_allclose(float(metrics["divergence"]), np.mean(log_dg - log_ag),
+                                   rtol=1e-3)
     assert alphas["spread"] == 1.0 and alphas["corner"] < 0.1, alphas
 
 
@@ -250,7 +262,11 @@ def test_omegas_estimate_has_a_schedule_of_its_own():
         "mega.omega=true", "sac.train_every=2"])
     trainer = make_train(config)
     # 100 refits of 2 env steps (one env): 200 iterations
-    assert trainer.update_periods() == {"sac": 2, "mega": 2, "mega_mix": 200}
+    assert trainer.update_periods() == {"sac": 2, "mega": 2, "mega_omega": 200}
+    with pytest.raises(ConfigError, match=r"mega.omega_every \(3\) must be a multiple of the "
+                       r"refit period \(2 env steps\)"):
+        make_train(resolve(env="dc_motor", curriculum="mega", overrides=[
+            "mega.omega=true", "sac.train_every=2", "mega.omega_every=3"]))
     with pytest.raises(ConfigError, match="mega.omega_every has no effect without"):
         resolve(curriculum="mega", overrides=["mega.omega_every=10"])
     with pytest.raises(ConfigError, match="mega.omega_samples must be > 0"):

@@ -321,7 +321,8 @@ def shaped(jaxpr, size, context=()):
 
 def test_omegas_estimate_stays_under_a_real_branch(tiny_overrides):
     """MEGA's OMEGA estimate (its 43 env goals' KDEs, no matmul) runs only under its
-    scheduled call's cond: no equation of that size sits outside one."""
+    scheduled call's cond: no equation of that size sits outside a cond, nor in the env
+    step and its episode boundaries."""
     config = resolve(overrides=tiny_overrides + [
         "num_envs=2", "mega.kde_samples=41", "mega.num_candidates=37", "mega.omega=true",
         "mega.omega_samples=43"], curriculum="mega", seeds=3)
@@ -330,6 +331,8 @@ def test_omegas_estimate_stays_under_a_real_branch(tiny_overrides):
     state = jax.eval_shape(trainer.init, run_keys(config), hp)
     contexts = list(shaped(jax.make_jaxpr(trainer.iteration)(state, hp).jaxpr, 43))
     assert contexts and all("cond" in context for context in contexts), contexts
+    # and not in the env step and its episode boundaries (a cond of their own)
+    assert not list(shaped(jax.make_jaxpr(trainer._step)(state, hp).jaxpr, 43))
 
 
 @pytest.mark.parametrize("sac_every, model_every, num_envs, levels", [
