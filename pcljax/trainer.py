@@ -81,8 +81,8 @@ class Trainer:
         self.learning_starts = max(settings.warmup_steps, settings.batch_size)
         agent_period, agent_updates = schedule(settings.train_every, E,
                                                f"{config.agent}.train_every")
-        #: loop iterations between the calls of each update group: the agent's, and the
-        #: curriculum model's (named after the curriculum) where it has one
+        #: loop iterations between the calls of each update group: the agent's, and each
+        #: call the curriculum schedules (`Curriculum.call_group`: `learn`'s named after it)
         self.periods = {self.agent.name: agent_period}
         #: per scheduled curriculum method, its update group and calls per loop call
         self.curriculum_calls, model_updates = {}, {}

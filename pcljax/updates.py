@@ -31,7 +31,7 @@ class Updates:
     batch_size: int
     #: agent updates per call, and per scheduled curriculum method its calls per call
     agent_updates: int
-    model_updates: dict
+    model_updates: dict[str, int]
     #: whether HER's relabelling is compiled in (any run of the batch relabels)
     use_her: bool
     #: the agent updates of a batch's runs go one run after another (`execution.in_turn`)
