@@ -269,8 +269,9 @@ class Comparisons:
     over the evaluations both reached (or the first `length`); each ordered pair and span
     is bootstrapped once however many tables show it."""
 
-    def __init__(self, experiments: dict[str, Pooled]):
-        self.experiments, self.done = experiments, {}
+    def __init__(self, experiments: dict[str, Pooled], reps: int):
+        #: bootstrap resamples per interval
+        self.experiments, self.reps, self.done = experiments, reps, {}
 
     def __call__(self, name: str, other: str,
                  length: int | None = None) -> tuple[int, Estimate, Estimate]:
@@ -281,7 +282,7 @@ class Comparisons:
             step, (x, y) = common_span(self.experiments[name], self.experiments[other])
             if length is not None:
                 step, x, y = int(self.experiments[name].steps[length - 1]), x[:length], y[:length]
-            self.done[name, other, length] = (step, *stats.improvement(x, y))
+            self.done[name, other, length] = (step, *stats.improvement(x, y, self.reps))
         return self.done[name, other, length]
 
     def row(self, name: str, other: str) -> str:
@@ -290,7 +291,7 @@ class Comparisons:
         return f"| {EXPERIMENTS[name]} | {name} | {other} | {step // 1000}k | {final} | {area} |"
 
 
-def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
+def statistics_tables(experiments: dict[str, Pooled], reps: int) -> list[str]:
     """Markdown: per experiment, final coverage over seeds with 95% intervals and best 3
     of N, the mean coverage over all evaluations (the area under the curve: who learns
     earlier) likewise, and the first step each seed reached `REACH_LEVEL`; then, on both
@@ -304,7 +305,7 @@ def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
              f"| first step >= {REACH_LEVEL} per seed (median) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, experiment in experiments.items():
-        summary = stats.curve_summary(experiment.steps, experiment.coverage, REACH_LEVEL)
+        summary = stats.curve_summary(experiment.steps, experiment.coverage, REACH_LEVEL, reps)
         best = stats.best_of(experiment.coverage[-1])
         reach = " / ".join("-" if s is None else f"{s // 1000}k" for s in summary.reach)
         lines.append(
@@ -314,7 +315,7 @@ def statistics_tables(experiments: dict[str, Pooled]) -> list[str]:
             f"{' / '.join(f'{c:.2f}' for c in best)} (mean {best.mean():.3f}) | "
             f"{PAPER[name]} | {summary.area_mean} | {summary.area_iqm} | {reach} "
             f"({median_step(summary)}) |")
-    compare = Comparisons(experiments)
+    compare = Comparisons(experiments, reps)
     pairs = [(name, uniform_of(name)) for name in experiments
              if not name.endswith("-uniform") and uniform_of(name) in experiments]
     if pairs:
@@ -352,7 +353,7 @@ def ranking(task: list[str], compare: Comparisons) -> list[str]:
 
     step, curves = common_span(*(compare.experiments[name] for name in task))
     steps = compare.experiments[task[0]].steps[:len(curves[0])]
-    summaries = {name: stats.curve_summary(steps, coverage, REACH_LEVEL)
+    summaries = {name: stats.curve_summary(steps, coverage, REACH_LEVEL, compare.reps)
                  for name, coverage in zip(task, curves, strict=True)}
     order = sorted(task, key=lambda name: -summaries[name].area_mean.value)
     uniform = uniform_of(task[0])
@@ -437,12 +438,14 @@ def experiments_of(out: Path, setting: str) -> dict[str, Pooled]:
     return found
 
 
-def report(out: Path, figures: Path | None, intervals: bool = True) -> str:
+def report(out: Path, figures: Path | None, intervals: bool = True,
+           reps: int | None = None) -> str:
     """Markdown tables (one set per setting) of the experiments under `out`, beside the
     paper's numbers: per seed, then (`intervals`, the stats extra) over seeds with 95%
     intervals, P(improvement) and PCL's difficulty signal; coverage figures per task
-    group into `figures` (with `intervals`, IQM curves with bands too)."""
-    from pcljax import plots
+    group into `figures` (with `intervals`, IQM curves with bands too); `reps`
+    bootstrap resamples per interval (None: `stats.REPS`)."""
+    from pcljax import plots, stats
 
     lines = []
     for setting in SETTINGS:
@@ -467,7 +470,7 @@ def report(out: Path, figures: Path | None, intervals: bool = True) -> str:
         lines.append("")
         several = {n: e for n, e in experiments.items() if len(e.seeds) >= 2}
         if intervals and several:
-            lines += [*statistics_tables(several), ""]
+            lines += [*statistics_tables(several, reps or stats.REPS), ""]
             signal = signal_table(several)
             if signal:
                 lines += ["PCL's difficulty signal (each scored episode's goal score and "

@@ -96,6 +96,10 @@ def test_run_parallel_passes_sigterm_on_to_every_child(tmp_path, monkeypatch):
     assert signal.getsignal(signal.SIGTERM) is before
 
 
+#: bootstrap resamples of the report tests' intervals (their checks hold at any count)
+REPS = 500
+
+
 def fake_run(folder: Path, seeds: list[int], coverage: list[list[float]], **config) -> Path:
     """A run folder with a config, a run table and one record per evaluation (5k apart)."""
     folder.mkdir(parents=True)
@@ -120,7 +124,7 @@ def test_report_pools_further_seeds_and_gives_intervals(tmp_path):
     # pooled up to the evaluations every folder reached (the first has two)
     assert uniform.seeds == [0, 1, 2, 3, 4] and uniform.steps.tolist() == [5000, 10000]
     np.testing.assert_allclose(uniform.coverage[-1], [0.3, 0.4, 0.5, 0.6, 0.75])
-    text = experiments.report(tmp_path, None)
+    text = experiments.report(tmp_path, None, reps=REPS)
     assert "| DC motor | dc_motor-uniform | 5 | 10k | 0.510 [" in text
     # final: every PCL seed (0.8-1.0) beats every uniform seed (0.3-0.75); mean over the
     # curve: PCL's 0.45, 0.40, 0.50 against uniform's 0.2, 0.3, 0.25, 0.35, 0.475 wins
@@ -135,7 +139,7 @@ def test_report_compares_every_curriculum_with_uniform_and_pcl_with_the_others(t
     fake_run(tmp_path / "defaults" / "dc_motor-pcl", [0, 1], [[0.0, 0.6], [0.5, 0.9]])
     fake_run(tmp_path / "defaults" / "dc_motor-mega", [0, 1], [[0.4, 0.1], [0.5, 0.2]],
              curriculum="mega")
-    text = experiments.report(tmp_path, None)
+    text = experiments.report(tmp_path, None, reps=REPS)
     # MEGA: final 0.5 and 0.2 against uniform's 0.3 and 0.4 -> 2 of 4 pairs won
     assert "| DC motor | dc_motor-mega | dc_motor-uniform | 10k | 0.500 [" in text
     # PCL against MEGA: final 0.5, 0.9 against 0.5, 0.2 -> (0.5 + 1 + 1 + 1) / 4; mean
@@ -167,7 +171,7 @@ def test_the_ranking_orders_a_task_by_mean_coverage_and_names_the_supported_diff
     fake_run(tmp_path / "defaults" / "dc_motor-pcl", seeds, [[0.8, 0.9, 0.8, 0.9, 0.85]] * 2)
     fake_run(tmp_path / "defaults" / "dc_motor-mega", seeds, [[0.1, 0.2, 0.2, 0.3, 0.2]] * 2,
              curriculum="mega")
-    text = experiments.report(tmp_path, None)
+    text = experiments.report(tmp_path, None, reps=REPS)
     table = text.split("ranked by")[1]
     rows = [line.split(" | ")[:2] for line in table.splitlines()
             if line[:3] in ("| 1", "| 2", "| 3")]
@@ -183,6 +187,6 @@ def test_the_ranking_orders_a_task_by_mean_coverage_and_names_the_supported_diff
     # with fewer seeds than VERDICT_SEEDS a side, no difference is named
     fake_run(tmp_path / "few" / "defaults" / "dc_motor-uniform", [0, 1], [[0.1, 0.2]] * 2)
     fake_run(tmp_path / "few" / "defaults" / "dc_motor-pcl", [0, 1], [[0.8, 0.9]] * 2)
-    few = experiments.report(tmp_path / "few", None).split("ranked by")[1]
+    few = experiments.report(tmp_path / "few", None, reps=REPS).split("ranked by")[1]
     assert "Of these 2 comparisons (2 of them not judged: fewer than 5 seeds a side)" in few
     assert few.rstrip().endswith("by chance): none.")
