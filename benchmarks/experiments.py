@@ -47,7 +47,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pcljax.stats import Estimate, first_reach
+from pcljax.stats import CurveSummary, Estimate, first_reach
 
 #: the paper's experiments in its order: (packaged config, group of the report)
 EXPERIMENTS = {
@@ -265,24 +265,38 @@ def is_pcl(name: str) -> bool:
 
 
 class Comparisons:
-    """P(X > Y) of pairs of pooled experiments, on final coverage and on mean coverage
-    over the evaluations both reached (or the first `length`); each ordered pair and span
-    is bootstrapped once however many tables show it."""
+    """The bootstrap estimates a report shows, each computed once however many tables
+    show it: per experiment its `stats.CurveSummary`, per ordered pair P(X > Y) on final
+    coverage and on mean coverage; both over the first `length` evaluations (None: all
+    the experiment reached, or both of the pair did)."""
 
     def __init__(self, experiments: dict[str, Pooled], reps: int):
         #: bootstrap resamples per interval
         self.experiments, self.reps, self.done = experiments, reps, {}
+
+    def summary(self, name: str, length: int | None = None) -> CurveSummary:
+        """The `stats.CurveSummary` of `name`'s first `length` evaluations."""
+        from pcljax import stats
+
+        experiment = self.experiments[name]
+        length = length or len(experiment.steps)
+        if (name, length) not in self.done:
+            self.done[name, length] = stats.curve_summary(
+                experiment.steps[:length], experiment.coverage[:length], REACH_LEVEL,
+                self.reps)
+        return self.done[name, length]
 
     def __call__(self, name: str, other: str,
                  length: int | None = None) -> tuple[int, Estimate, Estimate]:
         """(up to step, P(name > other) on final coverage, on mean coverage)."""
         from pcljax import stats
 
+        _, (x, y) = common_span(self.experiments[name], self.experiments[other])
+        length = length or len(x)
         if (name, other, length) not in self.done:
-            step, (x, y) = common_span(self.experiments[name], self.experiments[other])
-            if length is not None:
-                step, x, y = int(self.experiments[name].steps[length - 1]), x[:length], y[:length]
-            self.done[name, other, length] = (step, *stats.improvement(x, y, self.reps))
+            self.done[name, other, length] = (int(self.experiments[name].steps[length - 1]),
+                                              *stats.improvement(x[:length], y[:length],
+                                                                 self.reps))
         return self.done[name, other, length]
 
     def row(self, name: str, other: str) -> str:
@@ -304,8 +318,9 @@ def statistics_tables(experiments: dict[str, Pooled], reps: int) -> list[str]:
              f"| paper | mean coverage over evaluations: mean [95% CI] | its IQM [95% CI] "
              f"| first step >= {REACH_LEVEL} per seed (median) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    compare = Comparisons(experiments, reps)
     for name, experiment in experiments.items():
-        summary = stats.curve_summary(experiment.steps, experiment.coverage, REACH_LEVEL, reps)
+        summary = compare.summary(name)
         best = stats.best_of(experiment.coverage[-1])
         reach = " / ".join("-" if s is None else f"{s // 1000}k" for s in summary.reach)
         lines.append(
@@ -315,7 +330,6 @@ def statistics_tables(experiments: dict[str, Pooled], reps: int) -> list[str]:
             f"{' / '.join(f'{c:.2f}' for c in best)} (mean {best.mean():.3f}) | "
             f"{PAPER[name]} | {summary.area_mean} | {summary.area_iqm} | {reach} "
             f"({median_step(summary)}) |")
-    compare = Comparisons(experiments, reps)
     pairs = [(name, uniform_of(name)) for name in experiments
              if not name.endswith("-uniform") and uniform_of(name) in experiments]
     if pairs:
@@ -338,7 +352,7 @@ def statistics_tables(experiments: dict[str, Pooled], reps: int) -> list[str]:
     return lines
 
 
-def median_step(summary) -> str:
+def median_step(summary: CurveSummary) -> str:
     """The median first step at the summary's level, as `50k` or `never`."""
     median = summary.median_reach
     return "never" if np.isinf(median) else f"{int(median) // 1000}k"
@@ -349,12 +363,9 @@ def ranking(task: list[str], compare: Comparisons) -> list[str]:
     coverage over the evaluations all of them reached, with the final coverage, the
     median first step at `REACH_LEVEL`, P(X > uniform) and P(each PCL experiment > X);
     then, plainly, which of those comparisons' 95% intervals exclude 0.5."""
-    from pcljax import stats
-
     step, curves = common_span(*(compare.experiments[name] for name in task))
-    steps = compare.experiments[task[0]].steps[:len(curves[0])]
-    summaries = {name: stats.curve_summary(steps, coverage, REACH_LEVEL, compare.reps)
-                 for name, coverage in zip(task, curves, strict=True)}
+    length = len(curves[0])
+    summaries = {name: compare.summary(name, length) for name in task}
     order = sorted(task, key=lambda name: -summaries[name].area_mean.value)
     uniform = uniform_of(task[0])
     # (the other side of each column's comparison, whether the row's experiment is X)
@@ -374,7 +385,7 @@ def ranking(task: list[str], compare: Comparisons) -> list[str]:
                 cells.append("-")
                 continue
             x, y = (name, other) if row_is_x else (other, name)
-            _, final, area = compare(x, y, len(steps))
+            _, final, area = compare(x, y, length)
             cells.append(f"{area} / {final}")
             few = min(compare.experiments[n].coverage.shape[1] for n in (x, y)) < VERDICT_SEEDS
             for measure, estimate in (("mean coverage", area), ("final coverage", final)):
