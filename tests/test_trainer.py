@@ -263,13 +263,19 @@ def test_checkpoint_round_trip(trained, tmp_path):
     chex.assert_trees_all_equal(key_data(restored), key_data(state))
 
 
-def matmuls(jaxpr, context=()):
-    """(enclosing control-flow primitives, operand shapes) of every matmul of a jaxpr."""
+def equations(jaxpr, context=()):
+    """(enclosing control-flow primitives, equation) of every equation of a jaxpr, those
+    of its sub-jaxprs included."""
     for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "dot_general":
-            yield context, [v.aval.shape for v in eqn.invars]
+        yield context, eqn
         for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            yield from matmuls(sub, (*context, eqn.primitive.name))
+            yield from equations(sub, (*context, eqn.primitive.name))
+
+
+def matmuls(jaxpr):
+    """(enclosing control-flow primitives, operand shapes) of every matmul of a jaxpr."""
+    return [(context, [v.aval.shape for v in eqn.invars])
+            for context, eqn in equations(jaxpr) if eqn.primitive.name == "dot_general"]
 
 
 #: per curriculum: its overrides, the candidate count of its proposals and the batch
@@ -309,14 +315,11 @@ def test_rare_work_stays_under_real_branches(tiny_overrides, curriculum):
             assert "cond" in context, context
 
 
-def shaped(jaxpr, size, context=()):
+def shaped(jaxpr, size):
     """The enclosing control-flow primitives of every equation of a jaxpr with an output
     that has an axis of `size`."""
-    for eqn in jaxpr.eqns:
-        if any(size in getattr(v.aval, "shape", ()) for v in eqn.outvars):
-            yield context
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            yield from shaped(sub, size, (*context, eqn.primitive.name))
+    return [context for context, eqn in equations(jaxpr)
+            if any(size in getattr(v.aval, "shape", ()) for v in eqn.outvars)]
 
 
 def test_omegas_estimate_stays_under_a_real_branch(tiny_overrides):
@@ -329,10 +332,10 @@ def test_omegas_estimate_stays_under_a_real_branch(tiny_overrides):
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
     state = jax.eval_shape(trainer.init, run_keys(config), hp)
-    contexts = list(shaped(jax.make_jaxpr(trainer.iteration)(state, hp).jaxpr, 43))
+    contexts = shaped(jax.make_jaxpr(trainer.iteration)(state, hp).jaxpr, 43)
     assert contexts and all("cond" in context for context in contexts), contexts
     # and not in the env step and its episode boundaries (a cond of their own)
-    assert not list(shaped(jax.make_jaxpr(trainer._step)(state, hp).jaxpr, 43))
+    assert not shaped(jax.make_jaxpr(trainer._step)(state, hp).jaxpr, 43)
 
 
 @pytest.mark.parametrize("sac_every, model_every, num_envs, levels", [
