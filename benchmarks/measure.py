@@ -186,11 +186,27 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
     return rows
 
 
+#: settings that switch on a curriculum's optional scheduled calls; `curriculum_calls`
+#: times those calls beside the curriculum's own (its proposal and calls as configured)
+OPTIONAL_CALLS = {"mega": ["mega.omega=true"]}
+
+
 def curriculum_calls(env: str, config_name: str, agent: str, curriculum: str) -> list:
     """(name, call(curriculum state, key), its first argument, whether it carries its
     state on) of `curriculum`'s goal proposal and of each of its scheduled calls
-    (`learn` where it has a model)."""
-    _, trainer, run, hp = _one_run(env, curriculum, overrides(config_name, agent, curriculum))
+    (`learn` where it has a model), then of the calls only its `OPTIONAL_CALLS` schedule
+    (MEGA's `omega`)."""
+    settings = overrides(config_name, agent, curriculum)
+    calls = _proposal_and_scheduled(env, curriculum, settings)
+    if curriculum in OPTIONAL_CALLS:
+        known = {name for name, *_ in calls}
+        calls += [call for call in _proposal_and_scheduled(
+            env, curriculum, settings + OPTIONAL_CALLS[curriculum]) if call[0] not in known]
+    return calls
+
+
+def _proposal_and_scheduled(env: str, curriculum: str, settings: list[str]) -> list:
+    _, trainer, run, hp = _one_run(env, curriculum, settings)
     cur, view = trainer.curriculum, agent_view(trainer.agent, run.agent)
     s0 = run.env_state.obs[0]
 

@@ -1,0 +1,38 @@
+"""The benchmark's cost bookkeeping (`benchmarks.measure`): which curriculum calls the
+components section times, and how the loop's FLOPs per env step count each of them at
+its own period."""
+
+import pytest
+
+from benchmarks import measure
+
+
+def test_the_components_time_megas_omega_call_beside_its_own_calls(monkeypatch):
+    """MEGA's proposal and refit as configured (OMEGA off), then OMEGA's estimate, which
+    only `mega.omega=true` schedules."""
+    monkeypatch.setitem(measure.SAC_SETTINGS, "tiny", ([8], 16, 2))
+    names = [name for name, *_ in measure.curriculum_calls("dc_motor", "tiny", "sac", "mega")]
+    assert names == ["mega_proposal", "mega_learn", "mega_omega"]
+
+
+COMPONENTS = [{"component": name, "gflop": gflop} for name, gflop in
+              [("sac_update", 2.0), ("act", 0.5), ("mega_proposal", 40.0),
+               ("mega_learn", 10.0), ("mega_omega", 300.0)]]
+SCHEDULE = {"gradient_steps": 1, "sac_train_every": 4, "episode_length": 200}
+
+
+@pytest.mark.parametrize("calls, omega_gflop", [
+    ({"learn": 1000, "omega": 100_000}, 300.0 / 100_000),
+    ({"learn": 1000}, 0.0),  # OMEGA off: its timed call is not in the loop's schedule
+])
+def test_flops_per_env_step_counts_each_scheduled_call_at_its_period(calls, omega_gflop):
+    loop = {"curriculum": "mega", "schedule": {**SCHEDULE, "curriculum_calls": calls}}
+    by_hand = 2.0 / 4 + 0.5 + 40.0 / 200 + 10.0 / 1000 + omega_gflop
+    assert measure.flops_per_env_step(COMPONENTS, loop) == pytest.approx(by_hand * 1e9)
+
+
+def test_flops_per_env_step_reads_result_files_from_before_scheduled_calls():
+    """Older result files name the model's period `learn_every` and nothing else."""
+    loop = {"curriculum": "mega", "schedule": {**SCHEDULE, "learn_every": 1000}}
+    by_hand = 2.0 / 4 + 0.5 + 40.0 / 200 + 10.0 / 1000
+    assert measure.flops_per_env_step(COMPONENTS, loop) == pytest.approx(by_hand * 1e9)
