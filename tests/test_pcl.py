@@ -218,10 +218,10 @@ def test_batched_boundary_matches_proposing_env_by_env(tiny_overrides):
         "pcl.mdn.batch_size=16", "pcl.beta2=5.0"], curriculum="pcl", seeds=2)
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
-    state = trainer.init(jax.vmap(jax.random.key)(jnp.array([3, 4])), hp)
+    state = jax.jit(trainer.init)(jax.vmap(jax.random.key)(jnp.array([3, 4])), hp)
     runs = state.runs
-    learned, _ = jax.vmap(lambda cur, key, replay, networks, hp: trainer.curriculum.learn(
-        cur, key, replay, agent_view(trainer.agent, networks), hp))(
+    learned, _ = jax.jit(jax.vmap(lambda cur, key, replay, networks, hp: trainer.curriculum.learn(
+        cur, key, replay, agent_view(trainer.agent, networks), hp)))(
         runs.curriculum, jax.random.split(jax.random.key(5), 2), runs.replay, runs.agent, hp)
     assert bool(jnp.all(learned.model_changed))
     done = jnp.array([[1, 0, 1, 1], [0, 1, 0, 1]], jnp.float32)
@@ -231,13 +231,18 @@ def test_batched_boundary_matches_proposing_env_by_env(tiny_overrides):
     keys = jax.random.split(jax.random.key(6), 2)
     after, episode = jax.jit(trainer.episode_boundaries)(runs, keys, hp)
 
+    # the reference's steps compiled one by one (eager dispatch costs minutes)
+    update, reset = jax.jit(trainer.curriculum.update), jax.jit(trainer.env.reset)
+    prepare = jax.jit(lambda cur, key, obs, networks, hp: trainer.curriculum.prepare(
+        cur, key, obs, agent_view(trainer.agent, networks), hp))
+    choose = jax.jit(trainer.curriculum.choose)
     for k in range(2):
         cur = jax.tree.map(lambda leaf, k=k: leaf[k], learned)
         run_hp = jax.tree.map(lambda leaf, k=k: leaf[k], hp)
-        view = agent_view(trainer.agent, jax.tree.map(lambda leaf, k=k: leaf[k], runs.agent))
+        networks = jax.tree.map(lambda leaf, k=k: leaf[k], runs.agent)
         ended = [e for e in range(4) if done[k, e]]
         for e in ended:
-            cur = trainer.curriculum.update(cur, success[k, e] > 0, run_hp)
+            cur = update(cur, success[k, e] > 0, run_hp)
         reset_key, prepare_key, choose_key = jax.random.split(keys[k], 3)
         reset_keys = jax.random.split(reset_key, 4)
         prepare_keys = jax.random.split(prepare_key, 4)
@@ -246,10 +251,9 @@ def test_batched_boundary_matches_proposing_env_by_env(tiny_overrides):
             choose_key, env_key = jax.random.split(choose_key)
             choose_keys.append(env_key)
         for e in ended:
-            fresh = trainer.env.reset(reset_keys[e])
-            prepared = trainer.curriculum.prepare(cur, prepare_keys[e], fresh.obs, view,
-                                                  run_hp)
-            cur, goal, info = trainer.curriculum.choose(cur, prepared, choose_keys[e], run_hp)
+            fresh = reset(reset_keys[e])
+            prepared = prepare(cur, prepare_keys[e], fresh.obs, networks, run_hp)
+            cur, goal, info = choose(cur, prepared, choose_keys[e], run_hp)
             np.testing.assert_allclose(np.asarray(after.env_state.obs[k, e]),
                                        np.asarray(fresh.obs), rtol=1e-6)
             np.testing.assert_allclose(np.asarray(episode["goal"][k, e]), np.asarray(goal),
