@@ -171,7 +171,7 @@ def test_trainer_redraws_the_exploration_matrix_on_schedule(tiny_overrides, ever
     config = resolve(overrides=overrides, steps=32, seeds=2)
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
-    state = trainer.init(run_keys(config), hp)
+    state = jax.jit(trainer.init)(run_keys(config), hp)
     iteration = jax.jit(lambda s: trainer.iteration(s, hp)[0])
     changed = []
     for i in range(1, 17):

@@ -185,7 +185,7 @@ def test_each_ended_episode_reports_the_score_its_goal_was_chosen_with(tiny_over
                           "pcl.warmup_episodes=2", "pcl.mdn.batch_size=32",
                           "pcl.q_lower=0.25", "pcl.q_upper=0.75"], 1200)
     chunk = jax.jit(trainer.chunk, static_argnums=2)
-    state = trainer.init(keys, hp)
+    state = jax.jit(trainer.init)(keys, hp)
     state, _ = chunk(state, hp, 300)
     pending = jax.device_get(state.runs.goal_diagnostics)
     state, summary = jax.device_get(chunk(state, hp, 300))
@@ -282,7 +282,7 @@ def test_pcl_proposes_only_once_its_model_has_learned(tiny_overrides):
         tiny_overrides + ["pcl.mdn.hidden=[16]", "pcl.num_samples=16", "pcl.warmup_episodes=1",
                           "pcl.mdn.batch_size=16", "sac.warmup_steps=600"], 1200)
     chunk = jax.jit(trainer.chunk, static_argnums=(2, 3))
-    state = trainer.init(keys, hp)
+    state = jax.jit(trainer.init)(keys, hp)
     by_model, scored = [], []
     for _ in range(3):  # env steps 0-400, 400-800, 800-1200
         updates = np.asarray(state.runs.curriculum.mdn.updates)

@@ -198,7 +198,7 @@ def test_her_relabels_with_the_hold_rule(tiny_overrides):
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
     state, _ = jax.jit(trainer.chunk, static_argnums=2)(
-        trainer.init(jax.vmap(jax.random.key)(jnp.array([3])), hp), hp, 400)
+        jax.jit(trainer.init)(jax.vmap(jax.random.key)(jnp.array([3])), hp), hp, 400)
     replay = jax.tree.map(lambda a: a[0], state.runs.replay)
     run_hp = jax.tree.map(lambda a: a[0], hp)
     key = jax.random.key(11)
@@ -375,7 +375,7 @@ def test_chunks_give_the_results_of_iterations_one_by_one(tiny_overrides, case):
         "sac.warmup_steps=40", "sac.batch_size=32"], curriculum="pcl", steps=800, seeds=2)
     trainer = make_train(config)
     hp = stack_hyperparameters(config)
-    start = trainer.init(run_keys(config), hp)
+    start = jax.jit(trainer.init)(run_keys(config), hp)
     iterations = 4 * trainer.update_levels()[0][0] + 3
     chunk = jax.jit(trainer.chunk, static_argnums=(2, 3))
     state, episodes = start, 0
