@@ -9,8 +9,8 @@ Sections:
   peak        float32 matmul GFLOP/s of this machine: the roofline's ceiling
   components  agent update (--agent; SAC by default), acting step, and each curriculum's
               goal proposal and model update (PCL's MDN, MEGA's KDE refit, VDS's Q
-              ensemble): time, FLOPs (XLA cost analysis) and achieved GFLOP/s as a
-              fraction of the peak
+              ensemble; also MEGA's OMEGA estimate, `mega_omega`): time, FLOPs (XLA
+              cost analysis) and achieved GFLOP/s as a fraction of the peak
   loop        env steps/s of the training loop (--curricula: uniform, PCL, MEGA and VDS;
               DC motor and the 21x21 maze), compile apart, 1 run and vmapped batches of
               runs, a batch whose runs differ in traced hyperparameters, and the loop's
