@@ -231,7 +231,7 @@ def test_batched_boundary_matches_proposing_env_by_env(tiny_overrides):
     keys = jax.random.split(jax.random.key(6), 2)
     after, episode = jax.jit(trainer.episode_boundaries)(runs, keys, hp)
 
-    # the reference's steps compiled one by one (eager dispatch costs minutes)
+    # the reference's steps compiled one by one (eager dispatch was most of the time)
     update, reset = jax.jit(trainer.curriculum.update), jax.jit(trainer.env.reset)
     prepare = jax.jit(lambda cur, key, obs, networks, hp: trainer.curriculum.prepare(
         cur, key, obs, agent_view(trainer.agent, networks), hp))
