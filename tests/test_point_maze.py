@@ -473,15 +473,16 @@ def test_authors_rewards_and_time_feature(authors_maze):
         obs = jnp.array([1.0 + d, 2.0, 0.0, 0.0, 5.0])
         expected = -(1 - np.exp(-d)) + 5 * (d <= 0.45)
         np.testing.assert_allclose(float(env.dense_reward(obs, obs, goal)), expected, rtol=1e-5)
-    state = env.reset(jax.random.key(0))
+    # compiled: an MJX step dispatched op by op takes most of a minute
+    state = jax.jit(env.reset)(jax.random.key(0))
     assert float(state.obs[4]) == env.episode_length
-    state = env.step(state, jnp.zeros(2))
+    state = jax.jit(env.step)(state, jnp.zeros(2))
     assert float(state.obs[4]) == env.episode_length - 1
     sparse = envs.make("point_maze/u", sparse_reward=100.0)
-    state = sparse.reset(jax.random.key(0))
+    state = jax.jit(sparse.reset)(jax.random.key(0))
     at_goal = state.replace(pipeline_state=state.pipeline_state.replace(
         qpos=state.info["goal"]))
-    stepped = sparse.step(at_goal, jnp.zeros(2))
+    stepped = jax.jit(sparse.step)(at_goal, jnp.zeros(2))
     assert float(stepped.reward) == 100.0 and float(stepped.done) == 1.0
 
 
