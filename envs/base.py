@@ -23,6 +23,7 @@ from __future__ import annotations
 import abc
 import contextlib
 import io
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -34,7 +35,16 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):
     from brax.envs.base import Env, State
 
-__all__ = ["GoalEnv", "State"]
+__all__ = ["GoalEnv", "State", "load_goal_set"]
+
+DATA = Path(__file__).parent / "data"
+
+
+def load_goal_set(name: str) -> np.ndarray:
+    """The committed goal set `envs/data/<name>.csv` ('#' lines are comments; one goal
+    a line, its coordinates separated by commas) as float32 [num_goals, goal_size]."""
+    return np.loadtxt(DATA / f"{name}.csv", delimiter=",", comments="#",
+                      dtype=np.float32, ndmin=2)
 
 
 class GoalEnv(Env, abc.ABC):
@@ -113,6 +123,13 @@ class GoalEnv(Env, abc.ABC):
     def eval_goals(self) -> np.ndarray:
         """The fixed evaluation goal set, shape [num_goals, goal_size]."""
 
+    def heldout_goals(self) -> np.ndarray | None:
+        """A fixed held-out goal set [num_goals, goal_size] drawn once from the training
+        goal distribution and committed (`envs/data/heldout-<env>.csv`), never the
+        evaluation set: options and defaults are chosen on it, results reported on
+        `eval_goals`. None where the task has none."""
+        return None
+
     # ------------------------------------------------------------------ goal space
     @property
     def goal_size(self) -> int:
@@ -138,13 +155,16 @@ class GoalEnv(Env, abc.ABC):
         -|A| unless the task needs more precise actions than that allows."""
         return -float(self.action_size)
 
-    def goal_reached(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
-        """Whether an achieved goal is within tolerance of the goal (one step).
+    def goal_distance(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
+        """The distance of an achieved goal from the goal that the success rule compares
+        with the tolerance: the max-norm by default (the DC motor's |w - g|); the maze
+        overrides it with the Euclidean distance."""
+        return jnp.max(jnp.abs(achieved - goal), axis=-1)
 
-        Max-norm by default (the DC motor's |w - g| < tol); the maze overrides it
-        with the Euclidean distance.
-        """
-        return jnp.max(jnp.abs(achieved - goal), axis=-1) < self.success_tolerance
+    def goal_reached(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
+        """Whether an achieved goal is within tolerance of the goal (one step):
+        `goal_distance` < tolerance."""
+        return self.goal_distance(achieved, goal) < self.success_tolerance
 
     def dense_reward(self, obs: jax.Array, next_obs: jax.Array, goal: jax.Array) -> jax.Array:
         """The task's shaped reward of a step obs -> next_obs (tasks with "dense")."""

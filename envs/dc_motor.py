@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from envs.base import GoalEnv
+from envs.base import GoalEnv, load_goal_set
 
 #: error tolerance of the gym-dcmotor package's RK45 (`dcmotor_env.py`, `RK45(..., 1e-4)`)
 RK45_TOLERANCE = 1e-4
@@ -244,6 +244,10 @@ class DCMotor(GoalEnv):
         """
         std = self.success_tolerance / 3
         return float(np.log(std) + 0.5 * np.log(2 * np.pi * np.e))
+
+    def heldout_goals(self) -> np.ndarray:
+        """50 speeds drawn once uniformly from [-1, 1] (`envs/data/heldout-dc_motor.csv`)."""
+        return load_goal_set("heldout-dc_motor")
 
     def eval_goals(self) -> np.ndarray:
         """-1.0, -0.8, ..., 0.8: the authors' evaluator's goal set."""

@@ -283,9 +283,13 @@ class PointMaze(GoalEnv):
         """The goal cells' centres, no noise, shape [num_goal_cells, 2]."""
         return self.goal_centres.copy()
 
+    def goal_distance(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
+        """The Euclidean distance (gymnasium-robotics' rule)."""
+        return jnp.linalg.norm(achieved - goal, axis=-1)
+
     def goal_reached(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
         """Euclidean distance <= tolerance (gymnasium-robotics' rule)."""
-        return jnp.linalg.norm(achieved - goal, axis=-1) <= self.success_tolerance
+        return self.goal_distance(achieved, goal) <= self.success_tolerance
 
     def dense_reward(self, obs: jax.Array, next_obs: jax.Array, goal: jax.Array) -> jax.Array:
         """The authors' dense reward: -(1 - exp(-d)) + 5 [d <= tolerance], d = |xy - g|."""

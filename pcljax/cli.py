@@ -374,7 +374,9 @@ def evaluate(
         typer.echo(json.dumps({"step": report["step"], "attempts": report["attempts"],
                                "goals": report["goals"].tolist(),
                                "coverage_per_goal": per_goal.tolist(),
-                               "coverage": per_goal.mean(axis=1).tolist()}))
+                               "coverage": per_goal.mean(axis=1).tolist(),
+                               "tolerance": report["tolerance"],
+                               "closest": io.to_jsonable(report["closest"])}))
     else:
         runs = per_goal.shape[0]
         typer.echo(f"{run}: checkpoint at env step {report['step']}, "
@@ -408,7 +410,8 @@ def plot(
         "--intervals", help="Also draw IQM coverage over each folder's seeds with 95% "
         "bootstrap bands (coverage-iqm; needs 2+ seeds and the stats extra).")] = False,
 ) -> None:
-    """Draw coverage curves (runs overlaid) and each run's chosen goals, PNG and PDF."""
+    """Draw coverage curves (and held-out success where recorded; runs overlaid) and each
+    run's chosen goals, PNG and PDF."""
     from pcljax import io, plots
 
     for run in runs:
@@ -427,11 +430,16 @@ def plot(
     stems = [run / "goals" if out is None else out / f"{index}-{run.name}-goals"
              for index, run in enumerate(runs)]
     folder.mkdir(parents=True, exist_ok=True)
-    figures = [folder / "coverage", *([folder / "coverage-iqm"] if intervals else []), *stems]
-    io.check_writable([path for stem in figures for path in plots.figure_paths(stem)])
     with warnings.catch_warnings():  # a torn last line was reported above
         warnings.simplefilter("ignore", io.TornMetricsWarning)
-        written = plots.plot_coverage(runs, folder)
+        curves = plots.curve_figures(runs)
+    figures = [*(folder / plots.CURVES[metric][0] for metric in curves),
+               *([folder / "coverage-iqm"] if intervals else []), *stems]
+    io.check_writable([path for stem in figures for path in plots.figure_paths(stem)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", io.TornMetricsWarning)
+        written = [path for metric in curves
+                   for path in plots.plot_coverage(runs, folder, metric=metric)]
         if intervals:
             try:
                 written += plots.plot_coverage_intervals(runs, folder)

@@ -443,6 +443,10 @@ class TrainConfig:
     #: evaluation's start: the authors' evaluator, one stochastic pass under gSDE; fresh
     #: noise every step for the Gaussian). Attempts per goal: env_options.eval_attempts
     eval_policy: str = "deterministic"
+    #: also evaluate, at each coverage evaluation and with the same policy, the env's
+    #: held-out goals (`GoalEnv.heldout_goals`, where it has them; attempts per goal as
+    #: the evaluation's): the success rate `heldout_success`, on which options are chosen
+    heldout: bool = True
     sac: SACConfig = field(default_factory=SACConfig)
     td3: TD3Config = field(default_factory=TD3Config)
     replay: ReplayConfig = field(default_factory=ReplayConfig)

@@ -17,12 +17,23 @@ from matplotlib.patches import Circle, Rectangle
 
 from pcljax import io
 
+#: the per-run evaluation curves of a run folder: metric -> (figure name, axis label)
+CURVES = {"coverage": ("coverage", "coverage"),
+          "heldout_success": ("heldout", "success on the held-out goals")}
 
-def coverage_curves(run: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(steps [N], coverage [N, seeds]) of a run folder."""
-    records = io.read_metrics(run)
+
+def coverage_curves(run: str | Path, metric: str = "coverage") -> tuple[np.ndarray, np.ndarray]:
+    """(steps [N], `metric` [N, seeds]) of a run folder: its coverage, or another per-run
+    evaluation curve (`CURVES`) over the records that have it."""
+    records = [r for r in io.read_metrics(run) if metric in r]
     return (np.array([r["step"] for r in records]),
-            np.array([r["coverage"] for r in records], dtype=float))
+            np.array([r[metric] for r in records], dtype=float))
+
+
+def has_curve(runs: list[Path], metric: str) -> bool:
+    """Whether every run folder of `runs` recorded `metric` (older folders have no
+    held-out curve)."""
+    return all(coverage_curves(run, metric)[0].size for run in runs)
 
 
 def run_label(run: Path) -> str:
@@ -38,10 +49,11 @@ def run_label(run: Path) -> str:
     return label if run.name == label else f"{run.name}: {label}"
 
 
-def coverage_groups(run: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(label, steps, coverage [N, seeds]) for each hyperparameter variant of a run
+def coverage_groups(run: Path, metric: str = "coverage"
+                    ) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(label, steps, `metric` [N, seeds]) for each hyperparameter variant of a run
     folder's batch (one group when nothing was varied)."""
-    steps, coverage = coverage_curves(run)
+    steps, coverage = coverage_curves(run, metric)
     label = run_label(run)
     table = io.read_runs(run)
     if not table or not table[0]["vary"]:
@@ -54,18 +66,26 @@ def coverage_groups(run: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
     return groups
 
 
-def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Path]:
-    """Coverage vs env steps: each run's (or variant's) mean with its min-max band over
-    seeds, and each seed's own curve."""
+def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True,
+                  metric: str = "coverage") -> list[Path]:
+    """Coverage (or another curve of `CURVES`) vs env steps: each run's (or variant's)
+    mean with its min-max band over seeds, and each seed's own curve; saved as
+    `out`/<its figure name>.png/.pdf."""
     fig, ax, colors = coverage_axes()
-    groups = [group for run in runs for group in coverage_groups(run)]
+    groups = [group for run in runs for group in coverage_groups(run, metric)]
     for color, (label, steps, coverage) in zip(colors, groups, strict=False):
         ax.plot(steps, coverage.mean(axis=1), color=color, label=label)
         ax.fill_between(steps, coverage.min(axis=1), coverage.max(axis=1), color=color,
                         alpha=0.2)
         if per_seed:
             ax.plot(steps, coverage, color=color, alpha=0.35, linewidth=0.8)
-    return save_coverage(fig, ax, "coverage", out / "coverage")
+    name, label = CURVES[metric]
+    return save_coverage(fig, ax, label, out / name)
+
+
+def curve_figures(runs: list[Path]) -> list[str]:
+    """The curves of `CURVES` that every one of `runs` recorded (coverage always)."""
+    return ["coverage", *[m for m in CURVES if m != "coverage" and has_curve(runs, m)]]
 
 
 def coverage_axes():
@@ -185,6 +205,41 @@ def plot_trajectories(env, goals: np.ndarray, paths: np.ndarray, success: np.nda
         ax.set_ylabel("achieved goal")
     ax.set_title(title or f"evaluation episodes: {int(success.sum())} of {len(goals)} "
                  "succeeded", fontsize=9)
+    fig.tight_layout()
+    return save(fig, stem)
+
+
+def evaluation_closest(run: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(steps [T], closest holds [T, runs, episodes]) of the evaluations of a run folder
+    that recorded their episodes (folders from before the records: empty arrays)."""
+    records = [r for r in io.read_metrics(run) if "evaluation" in r]
+    closest = np.array([r["evaluation"]["closest"] for r in records], dtype=float)
+    return np.array([r["step"] for r in records]), closest
+
+
+def plot_closest_holds(closest: np.ndarray, steps: np.ndarray, goals: np.ndarray,
+                       tolerance: float, stem: Path, title: str) -> list[Path]:
+    """Each goal's closest hold over tolerance against `steps`, one panel per run, from
+    `closest` [runs, T, goals] (the best of a goal's attempts): below the dashed line at
+    1 the goal succeeded. Saved as `stem`.png/.pdf."""
+    runs = closest.shape[0]
+    fig = Figure(figsize=(3.2 * runs + 1.2, 3.4))
+    axes = np.atleast_1d(fig.subplots(1, runs, sharey=True, squeeze=False)[0])
+    colors = matplotlib.colormaps["coolwarm"](np.linspace(0, 1, len(goals)))
+    for run, ax in enumerate(axes):
+        for goal, color in zip(range(len(goals)), colors, strict=True):
+            ax.plot(steps, closest[run, :, goal] / tolerance, color=color, linewidth=0.9,
+                    label=f"{np.ravel(goals[goal])[0]:.2g}" if len(goals) <= 12 else None)
+        ax.axhline(1.0, color="black", linestyle="--", linewidth=0.8)
+        ax.set_yscale("log")
+        ax.set_title(f"run {run}", fontsize=9)
+        ax.set_xlabel("env steps" if steps.dtype.kind == "i" and steps.max() > 1000
+                      else "update")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("closest hold / tolerance")
+    if len(goals) <= 12:
+        axes[-1].legend(fontsize=6, title="goal", title_fontsize=7, loc="upper right")
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return save(fig, stem)
 

@@ -81,9 +81,11 @@ class TensorBoard:
                                     purge_step=start_step + 1 if start_step else None)
 
     def log(self, record: dict) -> None:
-        scalars = {f"coverage/run{run}": value for run, value in enumerate(record["coverage"])}
+        scalars = {f"{name}/run{run}": value
+                   for name in ("coverage", "heldout_success") if name in record
+                   for run, value in enumerate(record[name])}
         for name, value in record.items():
-            if name not in ("step", "chosen_goals", "goal_outcomes"):
+            if name not in ("step", "chosen_goals", "goal_outcomes", "evaluation"):
                 values = np.asarray(value if value is not None else np.nan, dtype=float)
                 finite = values[np.isfinite(values)]
                 key = name if values.ndim == 0 else f"{name}/mean"
@@ -241,8 +243,10 @@ class FolderLog:
         coverage = " ".join(f"{c:.2f}" for c in record["coverage"])
         self.bar.update(self.task, completed=min(chunk.step, self.config.steps),
                         rate=f"{record['env_steps_per_s']:.0f}", coverage=coverage)
+        heldout = ("  held-out " + " ".join(f"{c:.2f}" for c in record["heldout_success"])
+                   if "heldout_success" in record else "")
         self.bar.console.print(
-            f"step {chunk.step:>8}  coverage [{coverage}]  train success "
+            f"step {chunk.step:>8}  coverage [{coverage}]{heldout}  train success "
             f"{np.mean(record['train_success_rate']):.2f}  "
             f"{record['env_steps_per_s']:.0f} env steps/s")
 
@@ -307,7 +311,8 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer,
     from pcljax import plots
 
     if records:
-        plots.plot_coverage([out], out)
+        for metric in plots.curve_figures([out]):
+            plots.plot_coverage([out], out, metric=metric)
         plots.plot_goals(out, out / "goals")
     total = (step - start_step) * runs
     train_seconds = folder.train_seconds
@@ -334,8 +339,10 @@ def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
     """Evaluate the newest checkpoint of run folder `out` with the evaluation policy of
     its config (`eval_policy`: deterministic by default) for every run: `goals` [N, G]
     (default: the env's evaluation goals), `attempts` each (default: the env's).
-    Returns {"step", "goals" [N, G], "attempts", "success" [K, N, attempts], "skipped"
-    (why each newer checkpoint did not restore)} and, with `record`, "paths"
+    Returns {"step", "goals" [N, G], "attempts", "success" [K, N, attempts], "closest"
+    [K, N, attempts] (each episode's closest hold, `pcljax.evaluate`), "tolerance" (the
+    success rule's), "skipped" (why each newer checkpoint did not restore)} and, with
+    `record`, "paths"
     [K, T + 1, N * attempts, G] (achieved goals, goal-major like `eval_goal_set`)."""
     from pcljax.evaluate import eval_goal_set, rollout
 
@@ -365,12 +372,13 @@ def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
 
     policy = (state.runs.agent.actor_params,
               trainer.frozen_exploration(state.runs.exploration, len(targets)))
-    result = jax.device_get(jax.jit(jax.vmap(one))(policy, keys))
-    success, paths = result if record else (result, None)
+    episodes = jax.device_get(jax.jit(jax.vmap(one))(policy, keys))
     count = env.eval_attempts if attempts is None else attempts
     report = {"step": step, "goals": targets[::count], "attempts": count,
-              "success": np.asarray(success).reshape(config.runs, -1, count),
+              "success": np.asarray(episodes.success).reshape(config.runs, -1, count),
+              "closest": np.asarray(episodes.closest).reshape(config.runs, -1, count),
+              "tolerance": env.success_tolerance,
               "skipped": [why for _, why in skipped]}
     if record:
-        report["paths"] = np.asarray(paths)
+        report["paths"] = np.asarray(episodes.paths)
     return report

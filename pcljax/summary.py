@@ -11,6 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from pcljax import io
+from pcljax.evaluate import Episodes
+
+#: decimals of the closest holds in `metrics.jsonl` (tolerances are 1e-3 and above)
+_CLOSEST_DIGITS = 6
 
 
 def all_finite(tree: Any) -> jax.Array:
@@ -21,18 +25,24 @@ def all_finite(tree: Any) -> jax.Array:
     return jnp.all(jnp.stack(flags), axis=0) if flags else jnp.ones(leaves[0].shape[0], bool)
 
 
-def summarise(trace: dict, success: jax.Array, curriculum: str) -> dict:
-    """Per-run summaries of a chunk's trace: arrays with leading axis K. The trace has
-    the episode records of every iteration ("episode", [I, K, E, ...]) and, per update
-    group, every scheduled call's metrics (NaN where it did not run), env step and
-    whether it ran ("calls"). Metrics are named "<group>/<metric>" (`sac/critic_loss`,
-    `pcl/mdn_loss`), the diagnostics of the goals `curriculum` chose
-    "<curriculum>/<name>" (`pcl/band_size`)."""
+def summarise(trace: dict, evaluations: dict[str, Episodes], curriculum: str,
+              runs: int) -> dict:
+    """Per-run summaries of a chunk's trace and evaluations: arrays with leading axis K
+    (`runs`). The trace has the episode records of every iteration ("episode",
+    [I, K, E, ...]) and, per update group, every scheduled call's metrics (NaN where it
+    did not run), env step and whether it ran ("calls"). Metrics are named
+    "<group>/<metric>" (`sac/critic_loss`, `pcl/mdn_loss`), the diagnostics of the goals
+    `curriculum` chose "<curriculum>/<name>" (`pcl/band_size`). `evaluations`: the
+    coverage evaluation's episodes [K, N] under "coverage" (absent: not evaluated, NaN
+    coverage) and the held-out goals' under "heldout" (their success rate
+    "heldout_success")."""
     episode = trace["episode"]
     done = episode["done"].astype(jnp.float32)  # [I, K, E]
     episodes = jnp.sum(done, axis=(0, 2))
+    evaluation = evaluations.get("coverage")
     summary = {
-        "coverage": jnp.mean(success, axis=-1),
+        "coverage": (jnp.full(runs, jnp.nan) if evaluation is None
+                     else jnp.mean(evaluation.success, axis=-1)),
         "episodes": episodes,
         "train_success_rate": jnp.sum(done * episode["success"], axis=(0, 2))
         / jnp.maximum(episodes, 1),
@@ -51,6 +61,11 @@ def summarise(trace: dict, success: jax.Array, curriculum: str) -> dict:
         counted = (done > 0) & jnp.isfinite(values)
         summary[f"{curriculum}/{name}"] = jnp.sum(jnp.where(counted, values, 0.0),
                                                   axis=(0, 2)) / jnp.sum(counted, axis=(0, 2))
+    if "heldout" in evaluations:
+        summary["heldout_success"] = jnp.mean(evaluations["heldout"].success, axis=-1)
+    if evaluation is not None:  # per episode (goal-major), for the per-goal reports
+        summary["evaluation"] = {"success": evaluation.success,
+                                 "closest": evaluation.closest}
     summary["chosen_goals"] = episode["goal"]  # [I, K, E, G], valid where done
     summary["chosen_mask"] = episode["done"]
     # each finished episode's outcome beside the diagnostics its goal was chosen with
@@ -88,9 +103,15 @@ def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict
     record = {"step": step, "env_steps_per_s": steps / seconds, "chunk_seconds": seconds}
     for name, value in summary.items():
         if name in ("chosen_goals", "chosen_mask", "first_nonfinite", "ended_goal",
-                    "ended_success"):
+                    "ended_success", "evaluation"):
             continue
         record[name] = io.to_jsonable(value)
+    if "evaluation" in summary:
+        evaluation = summary["evaluation"]
+        record["evaluation"] = {
+            "success": np.asarray(evaluation["success"]).astype(int).tolist(),
+            "closest": io.to_jsonable(np.asarray(evaluation["closest"]).astype(float)
+                                      .round(_CLOSEST_DIGITS))}
     record["chosen_goals"] = chosen_goals(summary)
     outcomes = goal_outcomes(summary)
     if outcomes is not None:

@@ -31,7 +31,7 @@ from pcljax.agent import agent_config, make_agent
 from pcljax.boundary import episode_boundaries, goal_policy, where_tree
 from pcljax.config import ConfigError, TrainConfig
 from pcljax.curriculum import Policy, make_curriculum
-from pcljax.evaluate import make_evaluate
+from pcljax.evaluate import Episodes, Evaluate, make_evaluate
 from pcljax.execution import in_turn, sequential_updates
 from pcljax.runs import run_keys, run_table, shard_runs, stack_hyperparameters
 from pcljax.state import RunState, TrainState, init_run
@@ -99,6 +99,10 @@ class Trainer:
             sequential_updates(config))
         self.iterations_per_eval = config.eval_every // E
         self.evaluate = make_evaluate(env, self.evaluation_policy)
+        heldout = env.heldout_goals() if config.heldout else None
+        #: the evaluation on the env's held-out goals (None: off, or the env has none)
+        self.evaluate_heldout = (None if heldout is None
+                                 else make_evaluate(env, self.evaluation_policy, heldout))
 
     # ------------------------------------------------------------------- pieces
     def evaluation_policy(self, policy: tuple, x: jax.Array, key: jax.Array) -> jax.Array:
@@ -116,6 +120,13 @@ class Trainer:
         perturbed controller, as the authors' evaluator ran)."""
         return jax.tree.map(lambda leaf: jnp.broadcast_to(
             leaf[:, :1], (leaf.shape[0], episodes, *leaf.shape[2:])), exploration)
+
+    def evaluate_all(self, evaluation: Evaluate, runs: RunState, keys: jax.Array) -> Episodes:
+        """`evaluation` of every run's evaluation policy (its actor and, for an exploring
+        evaluation, its behaviour noise frozen), one key per run."""
+        policy = (runs.agent.actor_params,
+                  self.frozen_exploration(runs.exploration, evaluation.episodes))
+        return jax.vmap(evaluation)(policy, keys)
 
     def policy(self, actor_params: dict) -> Policy:
         """The deterministic goal-conditioned policy a curriculum scores goals with."""
@@ -230,16 +241,17 @@ class Trainer:
         state, trace = sched.periodic_scan(lambda state: self._step(state, hp),
                                            self._periodic(hp), state, start, iterations)
         runs = state.runs
-        keys = jax.vmap(jax.random.split)(runs.key)
+        # per run: its next key, the evaluation's and the held-out evaluation's
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(runs.key)
         runs = runs._replace(key=keys[:, 0])
+        evaluations = {}
         if evaluate:
-            policy = (runs.agent.actor_params,
-                      self.frozen_exploration(runs.exploration, self.evaluate.episodes))
-            success = jax.vmap(self.evaluate)(policy, keys[:, 1])
-        else:
-            success = jnp.full((keys.shape[0], 1), jnp.nan)
-        summary = summarise(self._trace(trace["steps"], trace["calls"]), success,
-                            self.curriculum.name)
+            evaluations["coverage"] = self.evaluate_all(self.evaluate, runs, keys[:, 1])
+            if self.evaluate_heldout is not None:
+                evaluations["heldout"] = self.evaluate_all(self.evaluate_heldout, runs,
+                                                           keys[:, 2])
+        summary = summarise(self._trace(trace["steps"], trace["calls"]), evaluations,
+                            self.curriculum.name, keys.shape[0])
         checked = {self.agent.name: runs.agent, self.curriculum.name: runs.curriculum,
                    "env": (runs.env_state.obs, runs.env_state.reward), "replay": runs.replay}
         for group, tree in checked.items():
