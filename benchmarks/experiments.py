@@ -89,6 +89,9 @@ PAPER = {
     **{name: "not in the paper" for name in ("dc_motor-mega", "dc_motor-vds",
                                               "square21-mega", "square21-vds")},
 }
+#: env steps after which the stability table measures the evaluations' noise (the
+#: DC motor's training success has levelled off by then under our defaults)
+STABLE_AFTER = 80_000
 #: the coverage whose first evaluated step the comparison of curricula reports
 REACH_LEVEL = 0.5
 #: the fewest seeds a side for the ranking to name a difference its interval supports:
@@ -197,6 +200,10 @@ class Pooled(NamedTuple):
     steps: np.ndarray  # [N], the evaluations every folder reached
     coverage: np.ndarray  # [N, seeds]
     seeds: list[int]
+    #: success on the env's held-out goals [N, seeds] (None: a folder did not record it)
+    heldout: np.ndarray | None = None
+    #: in-loop training success [N, seeds]
+    training: np.ndarray | None = None
 
 
 def pool(folders: list[Path]) -> Pooled:
@@ -226,8 +233,15 @@ def pool(folders: list[Path]) -> Pooled:
     steps = curves[0][0][:length]
     if any(not np.array_equal(s[:length], steps) for s, _ in curves):
         raise ValueError(f"{', '.join(map(str, folders))} evaluate at different steps")
+
+    def pooled(metric):
+        if not plots.has_curve(folders, metric):
+            return None
+        parts = [plots.coverage_curves(f, metric)[1][:length] for f in folders]
+        return np.concatenate(parts, axis=1) if all(len(p) == length for p in parts) else None
+
     return Pooled(folders, steps, np.concatenate([c[:length] for _, c in curves], axis=1),
-                  seeds)
+                  seeds, pooled("heldout_success"), pooled("train_success_rate"))
 
 
 def summarise(experiment: Pooled) -> dict:
@@ -349,6 +363,33 @@ def statistics_tables(experiments: dict[str, Pooled], reps: int) -> list[str]:
         task = [name for name in experiments if EXPERIMENTS[name] == group]
         if len(task) >= 2:
             lines += ["", *ranking(task, compare)]
+    return lines
+
+
+def stability_table(experiments: dict[str, Pooled], reps: int,
+                    after: int = STABLE_AFTER) -> list[str]:
+    """Markdown: how far each experiment's evaluations can be trusted
+    (`benchmarks.stability`): the mean over seeds, with its 95% interval, of the mean
+    |change| of coverage between consecutive evaluations after `after`, best minus
+    final, final coverage, in-loop training success after `after`, and the held-out
+    goals' final success and mean after `after` where recorded."""
+    from benchmarks.stability import run_numbers
+    from pcljax import stats
+
+    rows = {name: run_numbers(e.steps, e.coverage, e.heldout, e.training, after)
+            for name, e in experiments.items()
+            if e.training is not None and (e.steps > after).sum() >= 2}
+    if not rows:
+        return []
+    names = list(dict.fromkeys(n for numbers in rows.values() for n in numbers))
+    lines = [f"Stability after {after // 1000}k env steps (mean over seeds [95% CI]):", "",
+             "| experiment | seeds | " + " | ".join(names) + " |",
+             "| --- | --- |" + " --- |" * len(names)]
+    for name, numbers in rows.items():
+        cells = [str(stats.aggregate(numbers[n], "mean", reps)) if n in numbers else "-"
+                 for n in names]
+        lines.append(f"| {name} | {experiments[name].coverage.shape[1]} | "
+                     + " | ".join(cells) + " |")
     return lines
 
 
@@ -482,6 +523,9 @@ def report(out: Path, figures: Path | None, intervals: bool = True,
         several = {n: e for n, e in experiments.items() if len(e.seeds) >= 2}
         if intervals and several:
             lines += [*statistics_tables(several, reps or stats.REPS), ""]
+            stability = stability_table(several, reps or stats.REPS)
+            if stability:
+                lines += [*stability, ""]
             signal = signal_table(several)
             if signal:
                 lines += ["PCL's difficulty signal (each scored episode's goal score and "

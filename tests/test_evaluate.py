@@ -73,3 +73,22 @@ def test_heldout_goals_are_fixed_and_apart_from_the_evaluation_set():
     np.testing.assert_allclose(heldout[:, 0], expected, atol=1e-6)
     evaluation = make_evaluate(env, lambda policy, x, key: x[:, -1:], heldout)
     assert evaluation.episodes == 50 * env.eval_attempts
+
+
+def test_stability_numbers_by_hand():
+    from benchmarks.stability import run_numbers
+
+    steps = np.array([70_000, 80_000, 90_000, 100_000])
+    coverage = np.array([[0.9, 0.2], [0.1, 0.4], [0.5, 0.4], [0.7, 0.8]])
+    training = np.array([[0.5, 0.5], [0.9, 0.8], [1.0, 0.6], [0.8, 1.0]])
+    heldout = np.array([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6], [0.7, 0.9]])
+    numbers = run_numbers(steps, coverage, heldout, training, after=80_000)
+    # after 80k: the evaluations at 90k and 100k, one change each
+    np.testing.assert_allclose(numbers["change"], [0.2, 0.4])
+    np.testing.assert_allclose(numbers["best-final"], [0.2, 0.0])
+    np.testing.assert_allclose(numbers["final"], [0.7, 0.8])
+    np.testing.assert_allclose(numbers["training"], [0.9, 0.8])
+    np.testing.assert_allclose(numbers["held-out final"], [0.7, 0.9])
+    np.testing.assert_allclose(numbers["held-out late mean"], [0.6, 0.75])
+    with pytest.raises(ValueError, match="fewer than 2"):
+        run_numbers(steps, coverage, None, training, after=90_000)
