@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from envs.base import GoalEnv
-from pcljax.config import AgentConfig, TrainConfig
+from pcljax.config import TrainConfig
+from pcljax.config_agents import AgentConfig
 from pcljax.keys import scan_with_keys
 from pcljax.registry import Registry
 

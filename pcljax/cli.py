@@ -109,7 +109,7 @@ def with_config_options(vary: bool = True) -> Callable[[Callable], Callable]:
 
 def resolve_options(options: dict):
     """The config that `CONFIG_OPTIONS` values describe; refuses bad input (exit 2)."""
-    from pcljax.config import ConfigError
+    from pcljax.config_fields import ConfigError
     from pcljax.config_files import resolve
 
     options = dict(options)
@@ -213,7 +213,7 @@ def train(
     import time
 
     from pcljax import io, runner
-    from pcljax.config import ConfigError
+    from pcljax.config_fields import ConfigError
 
     tensorboard = tensorboard_choice(tensorboard)
     if resume is not None:
@@ -275,7 +275,7 @@ def sweep(
     import optuna
 
     from pcljax import sweep as tuning
-    from pcljax.config import ConfigError
+    from pcljax.config_fields import ConfigError
     from pcljax.runner import stop_requests
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # our own lines say what happens
@@ -343,7 +343,7 @@ def evaluate(
     import numpy as np
 
     from pcljax import io, plots, runner
-    from pcljax.config import ConfigError
+    from pcljax.config_fields import ConfigError
     from pcljax.config_files import check_number
 
     try:
@@ -455,7 +455,7 @@ def config_show(
 
     cfg = resolve_options(options)
     from pcljax import io
-    from pcljax.config import ConfigError
+    from pcljax.config_fields import ConfigError
     from pcljax.trainer import make_train
 
     try:

@@ -16,7 +16,8 @@ from typing import Any
 
 import tomli_w
 
-from pcljax.config import ConfigError, TrainConfig, field_types
+from pcljax.config import TrainConfig
+from pcljax.config_fields import ConfigError, field_types
 from pcljax.traced import curriculum_section_reason, validate_vary, variants
 
 #: fields that were renamed, with what to write instead (old configs are refused, not

@@ -29,7 +29,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from pcljax.config import ConfigError, TrainConfig
+from pcljax.config import TrainConfig
+from pcljax.config_fields import ConfigError
 from pcljax.config_files import from_dict, to_dict, validate
 
 CONFIG_FILE = "config.json"

@@ -59,7 +59,9 @@ import jax.numpy as jnp
 
 from envs.base import GoalEnv
 from pcljax import replay as rb
-from pcljax.config import ConfigError, MEGAConfig, TrainConfig
+from pcljax.config import TrainConfig
+from pcljax.config_curricula import MEGAConfig
+from pcljax.config_fields import ConfigError
 from pcljax.curriculum import Curriculum, register
 
 #: added to the sample's std before standardising (mrl's density.py)

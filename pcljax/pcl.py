@@ -29,7 +29,8 @@ import jax.numpy as jnp
 from envs.base import GoalEnv
 from pcljax import mdn as mdn_lib
 from pcljax import replay as rb
-from pcljax.config import PCLConfig, TrainConfig
+from pcljax.config import TrainConfig
+from pcljax.config_curricula import PCLConfig
 from pcljax.curriculum import Curriculum, Policy, register
 
 #: the minimum gap kept between Q_lower and Q_upper

@@ -6,7 +6,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 
-from pcljax.config import ConfigError
+from pcljax.config_fields import ConfigError
 
 
 class Registry:

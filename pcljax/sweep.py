@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pcljax.config import ConfigError, TrainConfig
+from pcljax.config import TrainConfig
+from pcljax.config_fields import ConfigError
 from pcljax.config_files import apply_overrides, from_dict, to_dict, validate
 from pcljax.loop import ChunkResult, Program, drive
 from pcljax.runs import shard_runs, trial_batch, trial_runs

@@ -1,4 +1,4 @@
-"""The traced hyperparameters, read from their declarations in `pcljax.config`: which
+"""The traced hyperparameters, read from their declarations in the config schema: which
 values they are (`TRACED`), when each acts (`inactive_reason`), their values as the
 arrays a compiled program takes (`hyperparameters`), and `vary`, the grid of them that
 one batch of runs trains: its checks (`validate_vary`) and the config of each of its
@@ -15,7 +15,9 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from pcljax.config import AgentConfig, Condition, ConfigError, TrainConfig, field_types
+from pcljax.config import TrainConfig
+from pcljax.config_agents import AgentConfig
+from pcljax.config_fields import Condition, ConfigError, field_types
 
 
 def _section_condition(name: str, section: type) -> Condition | None:
@@ -43,7 +45,7 @@ def _fields(cls: type, prefix: str = "",
 
 
 #: dotted names of the values that enter the compiled program as traced arrays (the
-#: fields declared with `config.traced`)
+#: fields declared with `config_fields.traced`)
 TRACED = tuple(name for name, f, _ in _fields(TrainConfig) if f.metadata.get("traced"))
 
 

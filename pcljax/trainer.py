@@ -29,7 +29,8 @@ import envs
 from pcljax import schedule as sched
 from pcljax.agent import agent_config, make_agent
 from pcljax.boundary import episode_boundaries, goal_policy, where_tree
-from pcljax.config import ConfigError, TrainConfig
+from pcljax.config import TrainConfig
+from pcljax.config_fields import ConfigError
 from pcljax.curriculum import Policy, make_curriculum
 from pcljax.evaluate import make_evaluate
 from pcljax.execution import in_turn, sequential_updates

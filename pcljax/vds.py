@@ -26,7 +26,8 @@ import optax
 
 from envs.base import GoalEnv
 from pcljax import replay as rb
-from pcljax.config import TrainConfig, VDSConfig
+from pcljax.config import TrainConfig
+from pcljax.config_curricula import VDSConfig
 from pcljax.curriculum import Curriculum, register
 from pcljax.networks import QNetwork
 from pcljax.optim import adam_init, adam_step

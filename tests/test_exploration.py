@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from pcljax.config import ConfigError
+from pcljax.config_fields import ConfigError
 from pcljax.config_files import resolve
 from pcljax.exploration import GaussianPolicy, GSDEPolicy
 from pcljax.sac import SAC

@@ -10,7 +10,7 @@ import scipy.stats
 import envs
 from pcljax import mega
 from pcljax import replay as rb
-from pcljax.config import ConfigError
+from pcljax.config_fields import ConfigError
 from pcljax.config_files import resolve
 from pcljax.curriculum import AgentView, make_curriculum
 from pcljax.traced import hyperparameters

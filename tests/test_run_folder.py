@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from pcljax import io
 from pcljax.cli import app
-from pcljax.config import ConfigError
+from pcljax.config_fields import ConfigError
 from pcljax.config_files import packaged_configs, resolve, to_dict, to_toml
 
 #: metric fields that are timings, not results
@@ -361,7 +361,9 @@ def test_to_toml_round_trips_every_field_type(tmp_path):
 def test_each_section_refuses_its_own_values_alone():
     """A section's `check` needs only what it is given of the rest (the replay's
     capacity, the env count), and PCL's covers its MDN; defaults pass."""
-    from pcljax.config import MDNConfig, PCLConfig, ReplayConfig, SACConfig, TrainConfig
+    from pcljax.config import TrainConfig
+    from pcljax.config_agents import ReplayConfig, SACConfig
+    from pcljax.config_curricula import MDNConfig, PCLConfig
 
     cases = [
         (lambda: SACConfig(batch_size=64).check("sac", 32),

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from pcljax import sweep
 from pcljax.cli import app
-from pcljax.config import ConfigError
+from pcljax.config_fields import ConfigError
 from pcljax.config_files import resolve
 from pcljax.runs import run_keys, stack_hyperparameters, trial_batch
 from pcljax.traced import hyperparameters
@@ -239,12 +239,14 @@ def test_traced_values_are_those_declared_on_their_fields():
     come from the `traced(...)` declarations of the config fields."""
     import dataclasses
 
-    from pcljax import config as cfg
+    from pcljax import config_agents as agents
+    from pcljax import config_curricula as curricula
     from pcljax import traced
 
     declared = []
-    for section in (cfg.SACConfig, cfg.TD3Config, cfg.ReplayConfig, cfg.PCLConfig,
-                    cfg.MDNConfig, cfg.MEGAConfig, cfg.VDSConfig):
+    for section in (agents.SACConfig, agents.TD3Config, agents.ReplayConfig,
+                    curricula.PCLConfig, curricula.MDNConfig, curricula.MEGAConfig,
+                    curricula.VDSConfig):
         declared += [f.name for f in dataclasses.fields(section) if f.metadata.get("traced")]
     assert sorted(name.rsplit(".", 1)[1] for name in traced.TRACED) == sorted(declared)
     base = resolve(curriculum="pcl", overrides=['pcl.strategy="multiweighted"'])

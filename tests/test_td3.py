@@ -163,7 +163,7 @@ def test_td3_trains_in_the_loop_and_varies_its_noise(tiny_overrides):
 def test_only_the_agent_in_use_is_checked_and_searched():
     """An unused agent's section neither refuses a config nor enters a sweep's space."""
     from pcljax import sweep
-    from pcljax.config import ConfigError
+    from pcljax.config_fields import ConfigError
 
     small = ["replay.capacity=200", "sac.batch_size=32", "pcl.mdn.batch_size=32"]
     resolve(overrides=small)  # td3.batch_size (256) exceeds the replay, but TD3 is unused

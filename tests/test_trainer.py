@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pcljax import replay as rb
-from pcljax.config import ConfigError
+from pcljax.config_fields import ConfigError
 from pcljax.config_files import resolve
 from pcljax.runs import run_keys, run_seeds, run_table, stack_hyperparameters
 from pcljax.trainer import make_train, schedule

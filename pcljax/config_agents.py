@@ -1,0 +1,173 @@
+"""The agents' sections of the run config (`[sac]`, `[td3]`, both an `AgentConfig`) and
+the replay's (`[replay]`), each refusing the values that cannot run through its own
+`check()`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pcljax.config_fields import require, traced
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """What every agent's section holds: its networks and its update schedule."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the actor and of each critic."""
+    batch_size: int = 256
+    """Transitions per agent update."""
+    learning_rate: float = traced(1e-3)
+    """Adam learning rate of the actor, the critics (and SAC's temperature).
+
+    Source: the paper's tuned SAC rates were 8e-4 to 1e-3.
+    """
+    gamma: float = traced(0.99)
+    """Discount factor."""
+    tau: float = traced(0.005)
+    """Polyak rate of the target critics per update."""
+    warmup_steps: int = 5000
+    """Env steps (per env) of uniformly random actions before the policy acts and learns."""
+    warmup_action_repeat: int = 50
+    """Env steps each warm-up random action is held.
+
+    1 gives i.i.d. uniform actions (as SB3); they never hold the DC motor's speed for
+    the 10 steps success needs, so no episode (even relabelled) succeeds and the agent
+    learns nothing.
+    """
+    train_every: int = 8
+    """Env steps (per run) between agent update calls, each of `gradient_steps` updates.
+
+    Source: the paper tuned 6-16.
+    """
+    gradient_steps: int = 1
+    """Gradient updates per agent update call."""
+
+    def check(self, name: str, capacity: int) -> None:
+        """Refuse values that cannot run (`name`: the section; `capacity`: the replay's);
+        an agent's section extends this with its own values."""
+        require(len(self.hidden) > 0 and all(w > 0 for w in self.hidden),
+                f"{name}.hidden must be positive layer widths, got {list(self.hidden)}")
+        require(self.batch_size > 0, f"{name}.batch_size must be > 0, got {self.batch_size}")
+        require(self.learning_rate > 0,
+                f"{name}.learning_rate must be > 0, got {self.learning_rate}")
+        require(0 <= self.gamma < 1, f"{name}.gamma must be in [0, 1), got {self.gamma}")
+        require(0 < self.tau <= 1, f"{name}.tau must be in (0, 1], got {self.tau}")
+        require(self.warmup_steps >= 0,
+                f"{name}.warmup_steps must be >= 0, got {self.warmup_steps}")
+        require(self.warmup_action_repeat > 0,
+                f"{name}.warmup_action_repeat must be > 0, got {self.warmup_action_repeat}")
+        require(self.train_every > 0, f"{name}.train_every must be > 0, got {self.train_every}")
+        require(self.gradient_steps > 0,
+                f"{name}.gradient_steps must be > 0, got {self.gradient_steps}")
+        require(self.batch_size <= capacity,
+                f"{name}.batch_size ({self.batch_size}) is larger than replay.capacity "
+                f"({capacity})")
+
+
+@dataclass(frozen=True)
+class SACConfig(AgentConfig):
+    """Soft actor-critic (`pcljax.sac`), the default agent."""
+
+    init_temperature: float = traced(0.1)
+    """Entropy temperature at the start.
+
+    0.1 rather than 1: with ~10^4 updates in a 150k-step run, a temperature starting at
+    1 is still too high to let the policy become precise when the run ends.
+    """
+    learn_temperature: bool = True
+    """Learn the temperature towards `target_entropy` (else it stays at its start)."""
+    target_entropy: float | None = None
+    """Target entropy of the learned temperature; None: the env's suggestion.
+
+    -|A| for most envs; the DC motor asks for precise actions.
+    """
+    exploration: str = "gaussian"
+    """The behaviour policy's noise (`pcljax.exploration`): "gaussian" or "gsde".
+
+    "gaussian": i.i.d. per step; "gsde": SB3's generalised state-dependent exploration,
+    as the authors ran.
+    """
+    gsde_redraw_every: int | None = None
+    """gSDE: env steps (per run) between redraws of every env's exploration matrix.
+
+    Unset: a redraw at every SAC update call (the authors' loop, which never runs SB3's
+    rollout collection, so the matrix changes once per gradient step only).
+    """
+    gsde_log_std_init: float = -3.0
+    """gSDE: initial log-std of the exploration matrix.
+
+    Source: SB3's `log_std_init` -3 under `use_sde=True`.
+    """
+    gsde_clip_mean: float = 2.0
+    """gSDE: clip of the pre-squash mean (0: no clip).
+
+    Source: SB3's `clip_mean` 2 under `use_sde=True`.
+    """
+
+    def check(self, name: str, capacity: int) -> None:
+        super().check(name, capacity)
+        require(self.init_temperature > 0,
+                f"{name}.init_temperature must be > 0, got {self.init_temperature}")
+        require(self.exploration in ("gaussian", "gsde"),
+                f"{name}.exploration must be gaussian or gsde, got {self.exploration!r}")
+        require(self.gsde_redraw_every is None or self.gsde_redraw_every >= 1,
+                f"{name}.gsde_redraw_every must be >= 1 env step (unset: once per SAC "
+                f"update), got {self.gsde_redraw_every}")
+        require(self.gsde_clip_mean >= 0, f"{name}.gsde_clip_mean must be >= 0 (0: no clip), "
+                f"got {self.gsde_clip_mean}")
+
+
+@dataclass(frozen=True)
+class TD3Config(AgentConfig):
+    """Twin delayed DDPG (Fujimoto et al. 2018; `pcljax.td3`)."""
+
+    action_noise: float = traced(0.1)
+    """Std of the Gaussian noise added to the behaviour actions.
+
+    Source: Fujimoto et al. 2018, 0.1.
+    """
+    target_noise: float = traced(0.2)
+    """Target policy smoothing: std of the noise on the target action.
+
+    Source: Fujimoto et al. 2018, 0.2.
+    """
+    target_noise_clip: float = traced(0.5)
+    """Target policy smoothing: the clip of that noise.
+
+    Source: Fujimoto et al. 2018, 0.5.
+    """
+    policy_delay: int = 2
+    """Critic updates per actor (and target network) update.
+
+    Source: Fujimoto et al. 2018, 2.
+    """
+
+    def check(self, name: str, capacity: int) -> None:
+        super().check(name, capacity)
+        for noise in ("action_noise", "target_noise", "target_noise_clip"):
+            value = getattr(self, noise)
+            require(value >= 0, f"{name}.{noise} must be >= 0, got {value}")
+        require(self.policy_delay >= 1,
+                f"{name}.policy_delay must be >= 1, got {self.policy_delay}")
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """The replay buffer (`pcljax.replay`) shared by the agent and the curriculum."""
+
+    capacity: int = 1_000_000
+    """Transitions stored per run (over all its parallel envs)."""
+    her_ratio: float = traced(0.8)
+    """Fraction of each agent minibatch relabelled with a future achieved goal.
+
+    HER "future", k = 4. On by default: under sparse rewards and a held success rule SAC
+    without it saw no reward in 150k DC-motor steps; set 0 for the paper's plain SAC.
+    """
+
+    def check(self, num_envs: int) -> None:
+        """Refuse values that cannot run (`num_envs`: the envs each run steps at once)."""
+        require(0 <= self.her_ratio <= 1,
+                f"replay.her_ratio must be in [0, 1], got {self.her_ratio}")
+        require(self.capacity >= num_envs,
+                f"replay.capacity ({self.capacity}) is below num_envs ({num_envs})")
