@@ -20,20 +20,49 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
+from typer._click.exceptions import NoArgsIsHelpError, UsageError  # typer 0.29's own click
 
 if TYPE_CHECKING:
     from pcljax.config import TrainConfig
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Goal-conditioned RL with probabilistic curriculum learning, in JAX.")
-config_app = typer.Typer(no_args_is_help=True, help="Inspect configs.")
-app.add_typer(config_app, name="config")
 
 
 def fail(message: str, code: int = 2) -> None:
     """Print a one-line error and exit (2: refused input)."""
     typer.echo(f"pcljax: error: {message}", err=True)
     raise typer.Exit(code)
+
+
+@contextlib.contextmanager
+def usage_in_one_line() -> Iterator[None]:
+    """A usage error (unknown option or command, missing or malformed value) as one
+    line and exit 2, as every other refusal; no arguments still print the help."""
+    try:
+        yield
+    except NoArgsIsHelpError:
+        raise
+    except UsageError as error:
+        where = error.ctx.command_path if error.ctx is not None else "pcljax"
+        fail(f"{error.format_message().rstrip('.')}; see {where} --help")
+
+
+class OneLineUsageErrors(typer.core.TyperGroup):
+    """The command groups, their own and their commands' usage errors in one line."""
+
+    def make_context(self, *args, **kwargs) -> typer.Context:
+        with usage_in_one_line():
+            return super().make_context(*args, **kwargs)
+
+    def invoke(self, ctx: typer.Context):
+        with usage_in_one_line():
+            return super().invoke(ctx)
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=OneLineUsageErrors,
+                  help="Goal-conditioned RL with probabilistic curriculum learning, in JAX.")
+config_app = typer.Typer(no_args_is_help=True, cls=OneLineUsageErrors,
+                         help="Inspect configs.")
+app.add_typer(config_app, name="config")
 
 
 @app.callback()
@@ -44,14 +73,15 @@ def _root() -> None:
 #: the options that describe a config, declared once: `train`, `sweep` and `config show`
 #: take them (`with_config_options`), each as a keyword of `resolve_options`
 CONFIG_OPTIONS = {
-    "env": Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")],
+    "env": Annotated[str | None, typer.Option(
+        help="dc_motor (default) or point_maze/MAZE, MAZE one of u, medium, large, "
+             "u_diverse_g, medium_diverse_g, large_diverse_g, bidirectional, square21.")],
     "curriculum": Annotated[str | None, typer.Option(help="uniform, pcl, mega or vds.")],
     "agent": Annotated[str | None, typer.Option(
         help="sac or td3 (its settings: the config section of that name).")],
     "steps": Annotated[int | None, typer.Option(help="Env steps per run.")],
     "seeds": Annotated[int | None, typer.Option(
-        help="Seeds seed..seed+K-1: for each combination of --vary (train), for each "
-             "trial (sweep).")],
+        help="Seeds seed..seed+K-1 for each combination of --vary.")],
     "seed": Annotated[int | None, typer.Option(help="First seed.")],
     "num_envs": Annotated[int | None, typer.Option(help="Parallel envs per run.")],
     "config": Annotated[Path | None, typer.Option(
@@ -66,6 +96,9 @@ CONFIG_OPTIONS = {
         help="Vary a traced hyperparameter across runs, all in one compiled program: "
              "--vary sac.learning_rate=1e-3,3e-4 (repeatable; runs = seeds x combinations).")],
 }
+#: --seeds of a command without --vary (sweep)
+TRIAL_SEEDS = Annotated[int | None, typer.Option(
+    help="Seeds seed..seed+K-1 for each trial (its objective: their mean final coverage).")]
 
 
 def split_cpu(count: int | None, runs: int, config: TrainConfig) -> None:
@@ -84,15 +117,16 @@ def option_flag(name: str) -> str:
 
 
 def with_config_options(vary: bool = True) -> Callable[[Callable], Callable]:
-    """Give a command the `CONFIG_OPTIONS` (less --vary unless `vary`); it receives their
-    values as one dict, `options`."""
+    """Give a command the `CONFIG_OPTIONS` (less --vary unless `vary`, and then
+    `TRIAL_SEEDS` as --seeds); it receives their values as one dict, `options`."""
     names = [name for name in CONFIG_OPTIONS if vary or name != "vary"]
+    annotations = {**CONFIG_OPTIONS, **({} if vary else {"seeds": TRIAL_SEEDS})}
 
     def decorate(command: Callable) -> Callable:
         own = inspect.signature(command, eval_str=True)
         params = [p for p in own.parameters.values() if p.name != "options"]
         added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None,
-                                   annotation=CONFIG_OPTIONS[name]) for name in names]
+                                   annotation=annotations[name]) for name in names]
 
         @functools.wraps(command)
         def with_options(**values):

@@ -1,6 +1,7 @@
 """`pcljax train`: refusals (exit 2, one line, nothing written) and a short real run."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -221,3 +222,33 @@ def test_the_config_options_are_the_same_for_train_sweep_and_config_show(runner)
     shown = runner.invoke(app, ["config", "show", "--json", "--agent", "td3", "--seeds", "2"])
     resolved = json.loads(shown.stdout)
     assert resolved["agent"] == "td3" and resolved["seeds"] == 2
+
+
+@pytest.mark.parametrize("args, match", [
+    (["train", "--bogus"], "No such option: --bogus"),
+    (["train", "--steps", "abc"], "Invalid value for '--steps'"),
+    (["train", "--curriculum"], "Option '--curriculum' requires an argument"),
+    (["eval"], "Missing argument 'run'"),
+    (["frobnicate"], "No such command 'frobnicate'"),
+    (["config", "show", "--nope"], "No such option: --nope"),
+])
+def test_usage_errors_are_one_line(runner, args, match):
+    """As every refusal: one line on stderr naming the help, exit 2."""
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and match in lines[0] and lines[0].endswith("--help"), result.stderr
+
+
+def test_help_names_every_env_and_sweep_seeds_no_vary(runner):
+    import typer.main
+
+    import envs
+
+    commands = typer.main.get_command(app).commands
+    env_help = next(p.help for p in commands["train"].params if p.name == "env")
+    words = set(re.findall(r"\w+", env_help))
+    for name in envs.registered():
+        assert name.split("/")[-1] in words, name
+    seeds_help = next(p.help for p in commands["sweep"].params if p.name == "seeds")
+    assert "--vary" not in seeds_help
