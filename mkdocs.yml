@@ -1,9 +1,11 @@
 site_name: pcljax
 site_description: JAX-native goal-conditioned RL with probabilistic curriculum learning (PCL)
 docs_dir: docs
-# the home page is README.md (docs/hooks/readme.py); serve and rebuild on its changes
+# the home page is README.md (docs/hooks/readme.py); the config and CLI references are
+# generated from the code (docs/hooks/generated.py); serve and rebuild on their changes
 hooks:
   - docs/hooks/readme.py
+  - docs/hooks/generated.py
 watch:
   - README.md
   - pcljax
@@ -14,6 +16,8 @@ exclude_docs: |
 
 theme:
   name: material
+  # the system's fonts: nothing fetched from the web, the site works offline
+  font: false
   features:
     - navigation.sections
     - navigation.top
@@ -30,7 +34,10 @@ markdown_extensions:
   - pymdownx.superfences
 
 plugins:
-  - search
+  # split words at spaces and dashes only, so that dotted and snake_case names
+  # (sac.gsde_redraw_every) are found whole
+  - search:
+      separator: '[\s\-]+'
   - mkdocstrings:
       handlers:
         python:
@@ -53,9 +60,20 @@ validation:
 
 nav:
   - Home: index.md
+  - Getting started: getting-started.md
   - CLI and configs: cli.md
+  - CLI reference: cli-reference.md
+  - Config reference: config-reference.md
   - Python API: python-api.md
-  - API reference: reference.md
+  - API reference:
+      - reference/index.md
+      - Configs: reference/configs.md
+      - Agents: reference/agents.md
+      - Curricula: reference/curricula.md
+      - Envs: reference/envs.md
+      - Training: reference/training.md
+      - Run folders: reference/run-folders.md
+      - Statistics and figures: reference/statistics.md
   - Tasks: tasks.md
   - Curricula: curricula.md
   - Reproducing the paper: authors-setting.md

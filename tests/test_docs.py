@@ -11,6 +11,7 @@ that the docs' `pcljax plot` examples draw (`PLOTTED`), made from metrics alone.
 from __future__ import annotations
 
 import ast
+import importlib.util
 import os
 import re
 import subprocess
@@ -143,3 +144,41 @@ def test_toml_block_is_a_config(block: Block, tmp_path: Path):
     path = tmp_path / "block.toml"
     path.write_text(block.text)
     resolve(path)  # raises ConfigError on a malformed or invalid config
+
+
+def generated_hook():
+    """docs/hooks/generated.py, which writes the config and CLI references."""
+    spec = importlib.util.spec_from_file_location("generated", ROOT / "docs/hooks/generated.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_config_reference_has_every_field_with_its_meaning():
+    import dataclasses
+
+    from pcljax.config import TrainConfig
+
+    hook = generated_hook()
+    for _, cls in hook.sections(TrainConfig):
+        docs = hook.attribute_docs(cls)
+        missing = [f.name for f in dataclasses.fields(cls) if not docs.get(f.name)]
+        assert not missing, f"{cls.__name__}: fields without an attribute docstring: {missing}"
+    table = hook.config_reference()
+    assert "| `pcl.mdn.lambda2` | `float` | `0.1` | yes |" in table
+    assert "| `mega.initial_cutoff` | `float` | `-3.0` | yes, with mega.use\\_cutoff |" in table
+
+
+def test_the_cli_reference_has_every_command_and_option():
+    import typer.main
+
+    from pcljax.cli import app
+
+    text = generated_hook().cli_reference()
+    root = typer.main.get_command(app)
+    for name, command in root.commands.items():
+        for sub in getattr(command, "commands", {name: command}).values():
+            path = "pcljax " + (name if sub is command else f"{name} {sub.name}")
+            assert f"## `{path}`" in text, path
+            for param in sub.params:
+                assert f"`{param.opts[0]}" in text or f"`{param.name}" in text, (path, param)
