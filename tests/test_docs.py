@@ -182,3 +182,12 @@ def test_the_cli_reference_has_every_command_and_option():
             assert f"## `{path}`" in text, path
             for param in sub.params:
                 assert f"`{param.opts[0]}" in text or f"`{param.name}" in text, (path, param)
+
+
+def test_every_figure_is_shown():
+    """Each PNG under docs/figures appears on a page (or is removed)."""
+    text = "\n".join(page.read_text() for page in PAGES)
+    figures = sorted((ROOT / "docs").glob("figures/**/*.png"))
+    unshown = [f.relative_to(ROOT / "docs").as_posix() for f in figures
+               if f.relative_to(ROOT / "docs").as_posix() not in text]
+    assert not unshown, f"figures no page shows: {unshown}"
