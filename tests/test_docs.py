@@ -191,3 +191,15 @@ def test_every_figure_is_shown():
     unshown = [f.relative_to(ROOT / "docs").as_posix() for f in figures
                if f.relative_to(ROOT / "docs").as_posix() not in text]
     assert not unshown, f"figures no page shows: {unshown}"
+
+
+def test_every_module_is_on_a_reference_page():
+    """Each module of pcljax and envs is documented on one page of docs/reference/ (the
+    command line, `cli` and any `cli_*`, has its own generated page)."""
+    text = "\n".join(p.read_text() for p in (ROOT / "docs/reference").glob("*.md"))
+    shown = re.findall(r"^::: (\S+)$", text, re.M)
+    modules = [f"{p.parent.name}.{p.stem}" for folder in ("pcljax", "envs")
+               for p in sorted((ROOT / folder).glob("*.py"))
+               if p.stem not in ("__init__", "__main__", "cli") and not p.stem.startswith("cli_")]
+    assert sorted(shown) == sorted(dict.fromkeys(shown)), "a module on two pages"
+    assert not set(modules) - set(shown), f"modules on no page: {set(modules) - set(shown)}"
