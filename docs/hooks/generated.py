@@ -96,7 +96,7 @@ def config_reference() -> str:
                 continue
             default = field.default if field.default is not dataclasses.MISSING \
                 else field.default_factory()
-            traced = ""
+            traced = "no"
             if field.metadata.get("traced"):
                 condition = field.metadata.get("when")
                 traced = "yes" + (f", with {condition.needs}" if condition else "")
