@@ -26,7 +26,6 @@ if TYPE_CHECKING:
     from pcljax.config import TrainConfig
 
 
-
 def fail(message: str, code: int = 2) -> None:
     """Print a one-line error and exit (2: refused input)."""
     typer.echo(f"pcljax: error: {message}", err=True)
