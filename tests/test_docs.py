@@ -11,6 +11,7 @@ that the docs' `pcljax plot` examples draw (`PLOTTED`), made from metrics alone.
 from __future__ import annotations
 
 import ast
+import importlib.util
 import os
 import re
 import subprocess
@@ -143,3 +144,62 @@ def test_toml_block_is_a_config(block: Block, tmp_path: Path):
     path = tmp_path / "block.toml"
     path.write_text(block.text)
     resolve(path)  # raises ConfigError on a malformed or invalid config
+
+
+def generated_hook():
+    """docs/hooks/generated.py, which writes the config and CLI references."""
+    spec = importlib.util.spec_from_file_location("generated", ROOT / "docs/hooks/generated.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_config_reference_has_every_field_with_its_meaning():
+    import dataclasses
+
+    from pcljax.config import TrainConfig
+
+    hook = generated_hook()
+    for _, cls in hook.sections(TrainConfig):
+        docs = hook.attribute_docs(cls)
+        missing = [f.name for f in dataclasses.fields(cls) if not docs.get(f.name)]
+        assert not missing, f"{cls.__name__}: fields without an attribute docstring: {missing}"
+    table = hook.config_reference()
+    assert "| `pcl.mdn.lambda2` | `float` | `0.1` | yes |" in table
+    assert "| `mega.initial_cutoff` | `float` | `-3.0` | yes, with mega.use\\_cutoff |" in table
+
+
+def test_the_cli_reference_has_every_command_and_option():
+    import typer.main
+
+    from pcljax.cli import app
+
+    text = generated_hook().cli_reference()
+    root = typer.main.get_command(app)
+    for name, command in root.commands.items():
+        for sub in getattr(command, "commands", {name: command}).values():
+            path = "pcljax " + (name if sub is command else f"{name} {sub.name}")
+            assert f"## `{path}`" in text, path
+            for param in sub.params:
+                assert f"`{param.opts[0]}" in text or f"`{param.name}" in text, (path, param)
+
+
+def test_every_figure_is_shown():
+    """Each PNG under docs/figures appears on a page (or is removed)."""
+    text = "\n".join(page.read_text() for page in PAGES)
+    figures = sorted((ROOT / "docs").glob("figures/**/*.png"))
+    unshown = [f.relative_to(ROOT / "docs").as_posix() for f in figures
+               if f.relative_to(ROOT / "docs").as_posix() not in text]
+    assert not unshown, f"figures no page shows: {unshown}"
+
+
+def test_every_module_is_on_a_reference_page():
+    """Each module of pcljax and envs is documented on one page of docs/reference/ (the
+    command line, `cli` and any `cli_*`, has its own generated page)."""
+    text = "\n".join(p.read_text() for p in (ROOT / "docs/reference").glob("*.md"))
+    shown = re.findall(r"^::: (\S+)$", text, re.M)
+    modules = [f"{p.parent.name}.{p.stem}" for folder in ("pcljax", "envs")
+               for p in sorted((ROOT / folder).glob("*.py"))
+               if p.stem not in ("__init__", "__main__", "cli") and not p.stem.startswith("cli_")]
+    assert sorted(shown) == sorted(dict.fromkeys(shown)), "a module on two pages"
+    assert not set(modules) - set(shown), f"modules on no page: {set(modules) - set(shown)}"
