@@ -3,12 +3,14 @@ off-policy goal-conditioned agent, the registry of agents, and one run's several
 on pre-drawn minibatches (how the runs of a batch apply theirs: `pcljax.execution`).
 
 An agent sees x = concat(obs, goal). Its state is a pytree with an `actor_params`
-field (what acting, evaluation and goal scoring read) and a `critic_params` field (what
-`value` reads: the curricula that judge goals by the agent's value). Settings live in the config
-section named like the agent (`sac`, `td3`), an `AgentConfig`; that section's traced
-values arrive as `hp` at call time. To add an agent: one file whose class subclasses
-`Agent` under `@register("name")`, a config section of that name, and its module in
-the `AGENTS` line below.
+field (what acting and goal scoring read), a `critic_params` field (what `value` reads:
+the curricula that judge goals by the agent's value) and an `actor_ema` field (None by
+default): the moving average of the actor that evaluation reads where one is kept
+(`actor_ema_rate` < 1), kept here for every agent (`init_state`, `update_many`).
+Settings live in the config section named like the agent (`sac`, `td3`), an
+`AgentConfig`; that section's traced values arrive as `hp` at call time. To add an
+agent: one file whose class subclasses `Agent` under `@register("name")`, a config
+section of that name, and its module in the `AGENTS` line below.
 """
 
 from __future__ import annotations
@@ -17,11 +19,13 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from envs.base import GoalEnv
 from pcljax.config import AgentConfig, TrainConfig
 from pcljax.keys import scan_with_keys
 from pcljax.registry import Registry
+from pcljax.traced import variants
 
 #: the agents by name; their modules register them when imported
 AGENTS = Registry("agent", ("pcljax.sac", "pcljax.td3"))
@@ -89,13 +93,38 @@ def agent_config(config: TrainConfig) -> AgentConfig:
     return getattr(config, config.agent)
 
 
+# ------------------------------------------------------- the actor's moving average
+def averages_actor(config: TrainConfig) -> bool:
+    """Whether the runs of `config` keep a moving average of the actor: where any run's
+    `actor_ema_rate` is below 1 (then every run of the batch keeps one; at rate 1 it
+    equals the actor)."""
+    return any(agent_config(c).actor_ema_rate < 1 for _, c in variants(config))
+
+
+def init_state(agent: Agent, key: jax.Array, hp: dict, average_actor: bool) -> Any:
+    """A fresh agent state (`Agent.init`) and, with `average_actor`, the actor's
+    average, starting at the actor."""
+    state = agent.init(key, hp)
+    return state._replace(actor_ema=state.actor_params) if average_actor else state
+
+
+def evaluated_actor(state: Any) -> Any:
+    """The actor parameters that evaluations and the saved policy act with: the
+    average where one is kept, else the actor."""
+    return state.actor_params if state.actor_ema is None else state.actor_ema
+
+
 # ------------------------------------------------------------- one run's updates
 def update_many(agent: Agent, state: Any, batches: dict, key: jax.Array,
                 hp: dict) -> tuple[Any, dict]:
-    """One run's updates, one after another, on pre-drawn minibatches (leading axis U);
-    metrics are their means."""
+    """One run's updates, one after another, on pre-drawn minibatches (leading axis U),
+    the actor's average (where kept) moved after each; metrics are their means."""
     def one(state, batch, key):
-        return agent.update(state, batch, key, hp)
+        new, metrics = agent.update(state, batch, key, hp)
+        if state.actor_ema is not None:
+            new = new._replace(actor_ema=optax.incremental_update(
+                new.actor_params, state.actor_ema, hp["actor_ema_rate"]))
+        return new, metrics
 
     state, metrics = scan_with_keys(one, state, batches, key)
     return state, jax.tree.map(jnp.mean, metrics)

@@ -63,6 +63,12 @@ class AgentConfig:
     #: `gradient_steps` updates every `train_every` env steps (the paper tuned 6-16)
     train_every: int = 8
     gradient_steps: int = 1
+    actor_ema_rate: float = traced(1.0)
+    """Rate r of an exponential moving average of the actor's parameters, updated after
+    every agent update (avg <- (1 - r) avg + r actor): coverage evaluations, `pcljax eval`
+    and the checkpoints' policy use the average. 1: no average (none is kept, the state
+    and the metrics are those of a run without it); any run of a batch below 1 keeps one
+    for every run of it."""
 
     def check(self, name: str, capacity: int) -> None:
         """Refuse values that cannot run (`name`: the section; `capacity`: the replay's);
@@ -81,6 +87,9 @@ class AgentConfig:
         require(self.train_every > 0, f"{name}.train_every must be > 0, got {self.train_every}")
         require(self.gradient_steps > 0,
                 f"{name}.gradient_steps must be > 0, got {self.gradient_steps}")
+        require(0 < self.actor_ema_rate <= 1,
+                f"{name}.actor_ema_rate must be in (0, 1] (1: no average), got "
+                f"{self.actor_ema_rate}")
         require(self.batch_size <= capacity,
                 f"{name}.batch_size ({self.batch_size}) is larger than replay.capacity "
                 f"({capacity})")

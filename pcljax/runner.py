@@ -363,8 +363,7 @@ def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
         return rollout(env, trainer.evaluation_policy, policy, jnp.asarray(targets), key,
                        record)
 
-    policy = (state.runs.agent.actor_params,
-              trainer.frozen_exploration(state.runs.exploration, len(targets)))
+    policy = trainer.evaluated_policy(state.runs, len(targets))
     result = jax.device_get(jax.jit(jax.vmap(one))(policy, keys))
     success, paths = result if record else (result, None)
     count = env.eval_attempts if attempts is None else attempts

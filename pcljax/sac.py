@@ -36,6 +36,8 @@ class SACState(NamedTuple):
     critic_opt: optax.OptState
     alpha_opt: optax.OptState
     updates: jax.Array
+    #: the average of `actor_params` (`agent.init_state`); None when none is kept
+    actor_ema: Any = None
 
 
 @register("sac")

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from envs.base import GoalEnv, State
 from pcljax import replay as rb
-from pcljax.agent import Agent
+from pcljax.agent import Agent, init_state
 from pcljax.boundary import agent_view, choose_goals
 from pcljax.curriculum import Curriculum
 
@@ -45,12 +45,14 @@ class TrainState(NamedTuple):
 
 
 def init_run(env: GoalEnv, agent: Agent, curriculum: Curriculum, num_envs: int,
-             capacity_per_env: int, key: jax.Array, hp: dict) -> RunState:
-    """One fresh run: networks, reset envs with their first goals, empty replay."""
+             capacity_per_env: int, key: jax.Array, hp: dict,
+             average_actor: bool = False) -> RunState:
+    """One fresh run: networks (with the actor's average if `average_actor`), reset envs
+    with their first goals, empty replay."""
     E = num_envs
     agent_key, cur_key, reset_key, prepare_key, choose_key, noise_key, key = jax.random.split(
         key, 7)
-    agent_state = agent.init(agent_key, hp[agent.name])
+    agent_state = init_state(agent, agent_key, hp[agent.name], average_actor)
     cur = curriculum.init(cur_key, hp)
     env_state = jax.vmap(env.reset)(jax.random.split(reset_key, E))
     prepared = jax.vmap(curriculum.prepare, in_axes=(None, 0, 0, None, None))(

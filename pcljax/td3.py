@@ -18,7 +18,7 @@ states and the behaviour noise scale the exploration state at `init`.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -51,6 +51,8 @@ class TD3State(NamedTuple):
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     updates: jax.Array
+    #: the average of `actor_params` (`agent.init_state`); None when none is kept
+    actor_ema: Any = None
 
 
 @register("td3")

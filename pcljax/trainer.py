@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 import envs
 from pcljax import schedule as sched
-from pcljax.agent import agent_config, make_agent
+from pcljax.agent import agent_config, averages_actor, evaluated_actor, make_agent
 from pcljax.boundary import episode_boundaries, goal_policy, where_tree
 from pcljax.config import ConfigError, TrainConfig
 from pcljax.curriculum import Policy, make_curriculum
@@ -76,6 +76,8 @@ class Trainer:
         #: the agent's config section; `agent.name` names it, and its group of `hp`
         self.settings = settings = agent_config(config)
         self.agent = make_agent(config, env)
+        #: whether the agent states keep a moving average of the actor (evaluation's)
+        self.average_actor = averages_actor(config)
         self.curriculum = make_curriculum(config, env)
         # learning starts after the random warm-up, once a batch can be drawn
         self.learning_starts = max(settings.warmup_steps, settings.batch_size)
@@ -108,6 +110,13 @@ class Trainer:
         if self.config.eval_policy == "deterministic":
             return self.agent.deterministic_action(actor_params, x)
         return self.agent.explore(actor_params, x, exploration, key)
+
+    def evaluated_policy(self, runs: RunState, episodes: int) -> tuple:
+        """Per run (leading axis), the `policy` of `evaluation_policy` for `episodes`
+        evaluation episodes: the actor it evaluates (its average where one is kept:
+        `agent.evaluated_actor`) and the frozen behaviour noise."""
+        return (evaluated_actor(runs.agent), self.frozen_exploration(runs.exploration,
+                                                                     episodes))
 
     @staticmethod
     def frozen_exploration(exploration: Any, episodes: int) -> Any:
@@ -153,7 +162,7 @@ class Trainer:
                               "stack_hyperparameters(config)")
         runs = jax.vmap(lambda key, hp: init_run(
             self.env, self.agent, self.curriculum, self.config.num_envs,
-            self.capacity_per_env, key, hp))(keys, hp)
+            self.capacity_per_env, key, hp, self.average_actor))(keys, hp)
         return TrainState(runs, jnp.zeros((), jnp.int32))
 
     # ---------------------------------------------------------------- iteration
@@ -233,8 +242,7 @@ class Trainer:
         keys = jax.vmap(jax.random.split)(runs.key)
         runs = runs._replace(key=keys[:, 0])
         if evaluate:
-            policy = (runs.agent.actor_params,
-                      self.frozen_exploration(runs.exploration, self.evaluate.episodes))
+            policy = self.evaluated_policy(runs, self.evaluate.episodes)
             success = jax.vmap(self.evaluate)(policy, keys[:, 1])
         else:
             success = jnp.full((keys.shape[0], 1), jnp.nan)
