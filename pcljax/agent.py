@@ -6,7 +6,8 @@ An agent sees x = concat(obs, goal). Its state is a pytree with an `actor_params
 field (what acting and goal scoring read), a `critic_params` field (what `value` reads:
 the curricula that judge goals by the agent's value) and an `actor_ema` field (None by
 default): the moving average of the actor that evaluation reads where one is kept
-(`actor_ema_rate` < 1), kept here for every agent (`init_state`, `update_many`).
+(`actor_ema_rate` < 1), kept here for every agent (`init_state`, `update_many`). A
+learning-rate schedule (`lr_schedule`) reads the state's `updates` count.
 Settings live in the config section named like the agent (`sac`, `td3`), an
 `AgentConfig`; that section's traced values arrive as `hp` at call time. To add an
 agent: one file whose class subclasses `Agent` under `@register("name")`, a config
@@ -24,6 +25,7 @@ import optax
 from envs.base import GoalEnv
 from pcljax.config import AgentConfig, TrainConfig
 from pcljax.keys import scan_with_keys
+from pcljax.optim import CONSTANT, LearningRate, at_learning_rate
 from pcljax.registry import Registry
 from pcljax.traced import variants
 
@@ -115,12 +117,20 @@ def evaluated_actor(state: Any) -> Any:
 
 
 # ------------------------------------------------------------- one run's updates
-def update_many(agent: Agent, state: Any, batches: dict, key: jax.Array,
-                hp: dict) -> tuple[Any, dict]:
-    """One run's updates, one after another, on pre-drawn minibatches (leading axis U),
-    the actor's average (where kept) moved after each; metrics are their means."""
+def update_many(agent: Agent, state: Any, batches: dict, key: jax.Array, hp: dict,
+                learning_rate: LearningRate = CONSTANT) -> tuple[Any, dict]:
+    """One run's updates, one after another, on pre-drawn minibatches (leading axis U):
+    a decaying `learning_rate` schedule sets each update's rate in the state's
+    optimisers first (at the state's `updates` count, reported as `learning_rate`), the
+    actor's average (where kept) moves after it; metrics are their means."""
     def one(state, batch, key):
+        rate = {}
+        if learning_rate.decays:
+            rate["learning_rate"] = learning_rate(hp["learning_rate"], hp["lr_floor"],
+                                                  state.updates)
+            state = at_learning_rate(state, rate["learning_rate"])
         new, metrics = agent.update(state, batch, key, hp)
+        metrics = {**metrics, **rate}
         if state.actor_ema is not None:
             new = new._replace(actor_ema=optax.incremental_update(
                 new.actor_params, state.actor_ema, hp["actor_ema_rate"]))

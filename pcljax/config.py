@@ -36,12 +36,19 @@ class Condition(NamedTuple):
     needs: str
 
 
-def traced(default: float, when: Condition | None = None) -> Any:
+def traced(default: float | None, when: Condition | None = None) -> Any:
     """A numeric hyperparameter that enters the compiled program as a traced value (so
     runs that differ in it share one program: `vary`, sweeps); `when`: the static
     setting it needs to act, beyond its section's (an agent's section acts while that
-    agent is in use, another section while its `WHEN` holds; read by `pcljax.traced`)."""
+    agent is in use, another section while its `WHEN` holds; read by `pcljax.traced`).
+    A None default is unset: its section's `check` requires a value where it acts."""
     return field(default=default, metadata={"traced": True, "when": when})
+
+
+#: the learning-rate schedules of the agents' optimisers (`optim.LearningRate`)
+LR_SCHEDULES = ("constant", "cosine", "linear")
+DECAYING = Condition(lambda c: getattr(c, c.agent).lr_schedule != "constant",
+                     "lr_schedule cosine or linear")
 
 
 @dataclass(frozen=True)
@@ -69,6 +76,14 @@ class AgentConfig:
     and the checkpoints' policy use the average. 1: no average (none is kept, the state
     and the metrics are those of a run without it); any run of a batch below 1 keeps one
     for every run of it."""
+    lr_schedule: str = "constant"
+    """The learning rate of the agent's optimisers over the run's agent updates:
+    "constant" (`learning_rate` throughout), or a decay from `learning_rate` to
+    `lr_floor` x `learning_rate` at the run's last update, "cosine" or "linear" (optax's
+    `cosine_decay_schedule`, `linear_schedule`)."""
+    lr_floor: float | None = traced(None, DECAYING)
+    """The fraction of `learning_rate` a decaying `lr_schedule` ends at, in [0, 1];
+    required by one."""
 
     def check(self, name: str, capacity: int) -> None:
         """Refuse values that cannot run (`name`: the section; `capacity`: the replay's);
@@ -90,6 +105,14 @@ class AgentConfig:
         require(0 < self.actor_ema_rate <= 1,
                 f"{name}.actor_ema_rate must be in (0, 1] (1: no average), got "
                 f"{self.actor_ema_rate}")
+        require(self.lr_schedule in LR_SCHEDULES,
+                f"{name}.lr_schedule must be {', '.join(LR_SCHEDULES[:-1])} or "
+                f"{LR_SCHEDULES[-1]}, got {self.lr_schedule!r}")
+        require(self.lr_schedule == "constant" or self.lr_floor is not None,
+                f"{name}.lr_schedule {self.lr_schedule} needs {name}.lr_floor, the fraction "
+                "of learning_rate it decays to")
+        require(self.lr_floor is None or 0 <= self.lr_floor <= 1,
+                f"{name}.lr_floor must be in [0, 1], got {self.lr_floor}")
         require(self.batch_size <= capacity,
                 f"{name}.batch_size ({self.batch_size}) is larger than replay.capacity "
                 f"({capacity})")

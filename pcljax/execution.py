@@ -14,6 +14,7 @@ import jax
 
 from pcljax.agent import Agent, agent_config, update_many
 from pcljax.config import TrainConfig
+from pcljax.optim import CONSTANT, LearningRate
 
 # ------------------------------------------------------------- updates of many runs
 #: `run_updates = "auto"` updates runs one after another on a CPU when the update is at
@@ -59,11 +60,12 @@ def in_turn(sequential: bool, runs: int) -> bool:
 
 
 def update_runs(agent: Agent, states: Any, batches: dict, keys: jax.Array, hp: dict,
-                sequential: bool) -> tuple[Any, dict]:
-    """`agent.update_many` for every run (leading axis K): vmapped, or one run after
-    another (`in_turn(sequential, K)`)."""
+                sequential: bool, learning_rate: LearningRate = CONSTANT
+                ) -> tuple[Any, dict]:
+    """`agent.update_many` (under the `learning_rate` schedule) for every run (leading
+    axis K): vmapped, or one run after another (`in_turn(sequential, K)`)."""
     def one(args):
-        return update_many(agent, *args)
+        return update_many(agent, *args, learning_rate)
 
     if in_turn(sequential, keys.shape[0]):
         return jax.lax.map(one, (states, batches, keys, hp))

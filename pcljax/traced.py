@@ -86,11 +86,14 @@ def replace(config: Any, dotted: str, value: Any) -> Any:
 def hyperparameters(config: TrainConfig) -> dict[str, dict[str, jnp.ndarray]]:
     """The traced hyperparameters as float32 scalars, grouped by section:
     {"sac": {"learning_rate": ...}, "td3": {...}, "replay": {...}, "pcl": {...},
-    "mdn": {...}} (every agent's section, the one in use reads its own)."""
+    "mdn": {...}} (every agent's section, the one in use reads its own). An unset value
+    (None, which the checks allow only where it does not act) is NaN."""
     groups: dict[str, dict[str, jnp.ndarray]] = {}
     for name in TRACED:
         *section, key = name.split(".")
-        groups.setdefault(section[-1], {})[key] = jnp.float32(get(config, name))
+        value = get(config, name)
+        groups.setdefault(section[-1], {})[key] = jnp.float32(
+            math.nan if value is None else value)
     return groups
 
 

@@ -33,6 +33,7 @@ from pcljax.config import ConfigError, TrainConfig
 from pcljax.curriculum import Policy, make_curriculum
 from pcljax.evaluate import make_evaluate
 from pcljax.execution import in_turn, sequential_updates
+from pcljax.optim import LearningRate
 from pcljax.runs import run_keys, run_table, shard_runs, stack_hyperparameters
 from pcljax.state import RunState, TrainState, init_run
 from pcljax.step import step_run
@@ -93,14 +94,24 @@ class Trainer:
             self.curriculum_calls[group] = method
             self.periods[group], model_updates[method] = schedule(
                 every, E, f"curriculum {method} every")
+        per_call = agent_updates * settings.gradient_steps
+        #: the agent updates of each run over `steps` (the learning-rate schedule's span)
+        self.agent_updates = per_call * self._agent_calls(agent_period)
         self.updates = Updates(
-            env, self.agent, self.curriculum, settings.batch_size,
-            agent_updates * settings.gradient_steps, model_updates,
+            env, self.agent, self.curriculum, settings.batch_size, per_call, model_updates,
             # HER's relabelling is compiled in if any run of the batch relabels
             any(c.replay.her_ratio > 0 for _, c in variants(config)),
-            sequential_updates(config))
+            sequential_updates(config), LearningRate(settings.lr_schedule, self.agent_updates))
         self.iterations_per_eval = config.eval_every // E
         self.evaluate = make_evaluate(env, self.evaluation_policy)
+
+    def _agent_calls(self, period: int) -> int:
+        """The agent's update calls in a run: at every `period`-th loop iteration i
+        (1-based, `steps` / num_envs of them) whose env steps i x num_envs reach
+        `learning_starts`."""
+        E = self.config.num_envs
+        first = max(1, -(-self.learning_starts // E))
+        return max(0, math.ceil(self.config.steps / E) // period - (first - 1) // period)
 
     # ------------------------------------------------------------------- pieces
     def evaluation_policy(self, policy: tuple, x: jax.Array, key: jax.Array) -> jax.Array:

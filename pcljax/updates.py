@@ -18,6 +18,7 @@ from pcljax.boundary import agent_view
 from pcljax.curriculum import Curriculum
 from pcljax.execution import update_runs
 from pcljax.keys import scan_with_keys
+from pcljax.optim import CONSTANT, LearningRate
 from pcljax.state import RunState
 
 
@@ -36,6 +37,8 @@ class Updates:
     use_her: bool
     #: the agent updates of a batch's runs go one run after another (`execution.in_turn`)
     sequential: bool
+    #: the agent's learning-rate schedule
+    learning_rate: LearningRate = CONSTANT
 
     def agent_batches(self, replay: rb.ReplayState, key: jax.Array, hp: dict) -> dict:
         """One run's minibatches of one call (leading axis `agent_updates`),
@@ -53,7 +56,7 @@ class Updates:
         batch_keys, update_keys = keys[:, 0], keys[:, 1]
         batches = jax.vmap(self.agent_batches)(runs.replay, batch_keys, hp)
         return update_runs(self.agent, runs.agent, batches, update_keys,
-                           hp[self.agent.name], self.sequential)
+                           hp[self.agent.name], self.sequential, self.learning_rate)
 
     def agent_call(self, runs: RunState, hp: dict) -> tuple[RunState, dict]:
         """The agent's call: the behaviour noise redrawn from the policy first where it

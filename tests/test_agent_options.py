@@ -95,3 +95,63 @@ def test_evaluations_and_the_saved_policy_act_with_the_average(tiny_overrides, t
         jnp.full(goals.shape[0], first_kernel_mean(policy[0]))))
     report = evaluate_checkpoint(tmp_path / "run")
     np.testing.assert_allclose(report["success"][:, 0, 0], averaged, rtol=1e-6)
+
+
+# ------------------------------------------------------------ learning-rate schedules
+@pytest.mark.parametrize("schedule", ["constant", "cosine", "linear"])
+def test_schedules_match_their_closed_forms(schedule):
+    """lr(t) = rate x (floor + (1 - floor) c(t)) with c = (1 + cos(pi t / H)) / 2
+    (cosine) or 1 - t / H (linear), held at the floor after H; 1 for constant."""
+    from pcljax.optim import LearningRate
+
+    rate, floor, horizon = 3e-4, 0.1, 40
+    steps = np.array([0, 1, 10, 20, 39, 40, 100])
+    t = np.minimum(steps, horizon) / horizon
+    shape = {"constant": np.ones_like(t), "cosine": (1 + np.cos(np.pi * t)) / 2,
+             "linear": 1 - t}[schedule]
+    got = jax.vmap(lambda s: LearningRate(schedule, horizon)(
+        jnp.float32(rate), jnp.float32(floor), s))(jnp.asarray(steps))
+    np.testing.assert_allclose(got, rate * (floor + (1 - floor) * shape), rtol=1e-5)
+
+
+def test_each_update_steps_at_its_scheduled_rate(agent_batch):
+    """Halfway through a linear decay to 0.2 over 8 updates the rate is 0.6 lr: the
+    state's optimisers hold it, it is reported, and a fresh Adam's first step moves
+    each weight by about it (bias-corrected m / sqrt(v) = sign)."""
+    from pcljax.optim import LearningRate
+
+    agent, hp = small_agent("sac", ["sac.lr_schedule=\"linear\"", "sac.lr_floor=0.2",
+                                    "sac.learning_rate=1e-3"])
+    state = agent.init(jax.random.key(0), hp)._replace(updates=jnp.int32(4))
+    new, metrics = jax.jit(lambda s: update_many(
+        agent, s, jax.tree.map(lambda x: x[None], agent_batch), jax.random.key(1), hp,
+        LearningRate("linear", 8)))(state)
+    np.testing.assert_allclose(metrics["learning_rate"], 6e-4, rtol=1e-6)
+    for opt in (new.actor_opt, new.critic_opt, new.alpha_opt):
+        np.testing.assert_allclose(opt.hyperparams["learning_rate"], 6e-4, rtol=1e-6)
+
+    def weights(state):
+        return np.asarray(state.critic_params["params"]["VmapQNetwork_0"]["MLP_0"][
+            "Dense_0"]["kernel"])
+
+    moved = np.abs(weights(new) - weights(state))
+    np.testing.assert_allclose(np.median(moved[moved > 0]), 6e-4, rtol=0.05)
+
+
+def test_a_run_decays_its_rate_over_its_updates(tiny_overrides):
+    """TD3 under a cosine schedule, its floor varied: the schedule spans exactly the
+    run's updates, so the last update steps at the closed form's rate of update H - 1."""
+    tiny = [o.replace("sac.", "td3.") for o in tiny_overrides]
+    config = resolve(overrides=[*tiny, "td3.lr_schedule=\"cosine\"",
+                                "vary.td3.lr_floor=[0.1, 0.5]"],
+                     agent="td3", steps=400, seeds=1)
+    trainer = make_train(config)
+    state, metrics = jax.jit(trainer.train)(run_keys(config), stack_hyperparameters(config))
+    horizon = trainer.agent_updates
+    np.testing.assert_array_equal(state.runs.agent.updates, [horizon, horizon])
+    assert horizon == 400 - 200 + 1
+    floor = np.array([0.1, 0.5])
+    last = 1e-3 * (floor + (1 - floor) * (1 + np.cos(np.pi * (horizon - 1) / horizon)) / 2)
+    for opt in (state.runs.agent.actor_opt, state.runs.agent.critic_opt):
+        np.testing.assert_allclose(opt.hyperparams["learning_rate"], last, rtol=1e-5)
+    assert np.all(np.isfinite(metrics["td3/learning_rate"]))
