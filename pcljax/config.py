@@ -84,6 +84,11 @@ class AgentConfig:
     lr_floor: float | None = traced(None, DECAYING)
     """The fraction of `learning_rate` a decaying `lr_schedule` ends at, in [0, 1];
     required by one."""
+    critic_layer_norm: bool = False
+    """LayerNorm in the critics' hidden blocks: Dense -> LayerNorm -> ReLU (JaxGCRL's
+    `use_ln`, BRO, SimBa)."""
+    actor_layer_norm: bool = False
+    """The same in the actor's hidden blocks."""
 
     def check(self, name: str, capacity: int) -> None:
         """Refuse values that cannot run (`name`: the section; `capacity`: the replay's);

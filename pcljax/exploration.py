@@ -46,10 +46,11 @@ class GaussianActor(nn.Module):
 
     hidden: Sequence[int]
     action_size: int
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = MLP(self.hidden)(x)
+        x = MLP(self.hidden, self.layer_norm)(x)
         mean = nn.Dense(self.action_size)(x)
         log_std = jnp.clip(nn.Dense(self.action_size)(x), LOG_STD_MIN, LOG_STD_MAX)
         return mean, log_std
@@ -64,8 +65,8 @@ def tanh_gaussian(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
 class GaussianPolicy:
     """i.i.d. tanh-Gaussian noise, drawn anew for every action."""
 
-    def __init__(self, hidden: Sequence[int], action_size: int):
-        self.network = GaussianActor(tuple(hidden), action_size)
+    def __init__(self, hidden: Sequence[int], action_size: int, layer_norm: bool = False):
+        self.network = GaussianActor(tuple(hidden), action_size, layer_norm)
 
     def draw_noise(self, key: jax.Array) -> jax.Array:
         return key
@@ -97,10 +98,11 @@ class GSDEActor(nn.Module):
     action_size: int
     log_std_init: float
     clip_mean: float
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        latent = MLP(self.hidden)(x)
+        latent = MLP(self.hidden, self.layer_norm)(x)
         mean = nn.Dense(self.action_size)(latent)
         if self.clip_mean > 0:
             mean = jnp.clip(mean, -self.clip_mean, self.clip_mean)
@@ -128,8 +130,9 @@ class GSDEPolicy:
     reaches log_std through the sampled actions too (SB3's reparametrised `rsample`)."""
 
     def __init__(self, hidden: Sequence[int], action_size: int, log_std_init: float = -3.0,
-                 clip_mean: float = 2.0):
-        self.network = GSDEActor(tuple(hidden), action_size, log_std_init, clip_mean)
+                 clip_mean: float = 2.0, layer_norm: bool = False):
+        self.network = GSDEActor(tuple(hidden), action_size, log_std_init, clip_mean,
+                                 layer_norm)
         self.shape = (int(hidden[-1]), action_size)
 
     def draw_noise(self, key: jax.Array) -> jax.Array:
@@ -168,10 +171,11 @@ class GSDEPolicy:
 
 
 def make_policy(exploration: str, hidden: Sequence[int], action_size: int,
-                log_std_init: float = -3.0, clip_mean: float = 2.0):
-    """The policy of an exploration kind: "gaussian" or "gsde"."""
+                log_std_init: float = -3.0, clip_mean: float = 2.0, layer_norm: bool = False):
+    """The policy of an exploration kind: "gaussian" or "gsde" (`layer_norm`: in its
+    actor's hidden blocks)."""
     if exploration == "gaussian":
-        return GaussianPolicy(hidden, action_size)
+        return GaussianPolicy(hidden, action_size, layer_norm)
     if exploration == "gsde":
-        return GSDEPolicy(hidden, action_size, log_std_init, clip_mean)
+        return GSDEPolicy(hidden, action_size, log_std_init, clip_mean, layer_norm)
     raise ValueError(f"unknown exploration {exploration!r}; choose gaussian or gsde")

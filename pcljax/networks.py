@@ -10,23 +10,30 @@ import jax.numpy as jnp
 
 
 class MLP(nn.Module):
-    """Dense -> ReLU blocks."""
+    """Dense -> ReLU blocks; with `layer_norm`, Dense -> LayerNorm -> ReLU (JaxGCRL's
+    `use_ln`, BRO, SimBa: each block's pre-activations normalised per sample, with a
+    learned scale and offset)."""
 
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
+            x = nn.Dense(width)(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = nn.relu(x)
         return x
 
 
 class QNetwork(nn.Module):
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, action: jax.Array) -> jax.Array:
-        x = MLP(self.hidden)(jnp.concatenate([x, action], axis=-1))
+        x = MLP(self.hidden, self.layer_norm)(jnp.concatenate([x, action], axis=-1))
         return nn.Dense(1)(x)[..., 0]
 
 
@@ -34,6 +41,7 @@ class TwinCritic(nn.Module):
     """Two independent Q networks as one ensemble: output shape [2, batch]."""
 
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, action: jax.Array) -> jax.Array:
@@ -45,4 +53,4 @@ class TwinCritic(nn.Module):
             out_axes=0,
             axis_size=2,
         )
-        return ensemble(self.hidden)(x, action)
+        return ensemble(self.hidden, self.layer_norm)(x, action)

@@ -62,13 +62,15 @@ class SAC(Agent):
         gsde_log_std_init: float = -3.0,
         gsde_clip_mean: float = 2.0,
         redraw_every: int | None = None,
+        actor_layer_norm: bool = False,
+        critic_layer_norm: bool = False,
     ):
         self.input_size = obs_size + goal_size
         self.action_size = action_size
         self.policy = make_policy(exploration, hidden, action_size, gsde_log_std_init,
-                                  gsde_clip_mean)
+                                  gsde_clip_mean, actor_layer_norm)
         self.actor = self.policy.network
-        self.critic = TwinCritic(tuple(hidden))
+        self.critic = TwinCritic(tuple(hidden), critic_layer_norm)
         self.learn_temperature = learn_temperature
         self.target_entropy = -float(action_size) if target_entropy is None else target_entropy
         #: gSDE: steps of each env between redraws of the exploration matrices
@@ -81,7 +83,8 @@ class SAC(Agent):
                           else sac.target_entropy)
         return cls(int(env.observation_size), env.goal_size, env.action_size, sac.hidden,
                    sac.learn_temperature, target_entropy, sac.exploration,
-                   sac.gsde_log_std_init, sac.gsde_clip_mean, sac.gsde_redraw_every)
+                   sac.gsde_log_std_init, sac.gsde_clip_mean, sac.gsde_redraw_every,
+                   sac.actor_layer_norm, sac.critic_layer_norm)
 
     # ------------------------------------------------------------------ init / act
     def init(self, key: jax.Array, hp: dict) -> SACState:

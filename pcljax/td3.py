@@ -37,10 +37,11 @@ class DeterministicActor(nn.Module):
 
     hidden: Sequence[int]
     action_size: int
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return jnp.tanh(nn.Dense(self.action_size)(MLP(self.hidden)(x)))
+        return jnp.tanh(nn.Dense(self.action_size)(MLP(self.hidden, self.layer_norm)(x)))
 
 
 class TD3State(NamedTuple):
@@ -60,18 +61,19 @@ class TD3(Agent):
     """Networks, losses and the update of goal-conditioned TD3 (module docstring)."""
 
     def __init__(self, obs_size: int, goal_size: int, action_size: int,
-                 hidden: Sequence[int] = (256, 256), policy_delay: int = 2):
+                 hidden: Sequence[int] = (256, 256), policy_delay: int = 2,
+                 actor_layer_norm: bool = False, critic_layer_norm: bool = False):
         self.input_size = obs_size + goal_size
         self.action_size = action_size
-        self.actor = DeterministicActor(tuple(hidden), action_size)
-        self.critic = TwinCritic(tuple(hidden))
+        self.actor = DeterministicActor(tuple(hidden), action_size, actor_layer_norm)
+        self.critic = TwinCritic(tuple(hidden), critic_layer_norm)
         self.policy_delay = policy_delay
 
     @classmethod
     def from_config(cls, config: TrainConfig, env: GoalEnv) -> TD3:
         td3 = agent_config(config)
         return cls(int(env.observation_size), env.goal_size, env.action_size, td3.hidden,
-                   td3.policy_delay)
+                   td3.policy_delay, td3.actor_layer_norm, td3.critic_layer_norm)
 
     def init(self, key: jax.Array, hp: dict) -> TD3State:
         actor_key, critic_key = jax.random.split(key)

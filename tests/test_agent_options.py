@@ -155,3 +155,64 @@ def test_a_run_decays_its_rate_over_its_updates(tiny_overrides):
     for opt in (state.runs.agent.actor_opt, state.runs.agent.critic_opt):
         np.testing.assert_allclose(opt.hyperparams["learning_rate"], last, rtol=1e-5)
     assert np.all(np.isfinite(metrics["td3/learning_rate"]))
+
+
+# ------------------------------------------------------------------------ LayerNorm
+def test_layer_norm_blocks_match_the_hand_computation():
+    """Dense -> LayerNorm -> ReLU: the normalised pre-activations have zero mean and unit
+    variance per row, and the block is relu((h - mean) / sqrt(var + 1e-6) * scale +
+    offset) by hand in numpy."""
+    from pcljax.networks import MLP
+
+    mlp = MLP((16, 8), layer_norm=True)
+    x = jax.random.normal(jax.random.key(0), (5, 3))
+    params = mlp.init(jax.random.key(1), x)
+    # scales and offsets away from their initial 1 and 0, so the test sees them used
+    params = jax.tree_util.tree_map_with_path(
+        lambda path, p: p + 0.3 * jax.random.normal(jax.random.key(len(path)), p.shape)
+        if "LayerNorm" in jax.tree_util.keystr(path) else p, params)
+    out, seen = mlp.apply(params, x, capture_intermediates=True)
+    for name in ("LayerNorm_0", "LayerNorm_1"):
+        layer = params["params"][name]
+        normed = (np.asarray(seen["intermediates"][name]["__call__"][0])
+                  - np.asarray(layer["bias"])) / np.asarray(layer["scale"])
+        np.testing.assert_allclose(normed.mean(axis=1), 0.0, atol=1e-5)
+        np.testing.assert_allclose(normed.var(axis=1), 1.0, rtol=1e-4)
+    h = np.asarray(x)
+    for i in range(2):
+        dense, norm = params["params"][f"Dense_{i}"], params["params"][f"LayerNorm_{i}"]
+        h = h @ np.asarray(dense["kernel"]) + np.asarray(dense["bias"])
+        h = (h - h.mean(axis=1, keepdims=True)) / np.sqrt(h.var(axis=1, keepdims=True) + 1e-6)
+        h = np.maximum(h * np.asarray(norm["scale"]) + np.asarray(norm["bias"]), 0.0)
+    np.testing.assert_allclose(np.asarray(out), h, rtol=1e-4, atol=1e-5)
+
+
+def layer_norms(params) -> int:
+    return sum("LayerNorm" in jax.tree_util.keystr(path)
+               for path, _ in jax.tree_util.tree_leaves_with_path(params))
+
+
+@pytest.mark.parametrize("name", ["sac", "td3"])
+@pytest.mark.parametrize("critic, actor", [(False, False), (True, False), (True, True)])
+def test_layer_norm_goes_where_asked(name, critic, actor):
+    """Each network gets LayerNorm in each hidden block only with its own option."""
+    config = resolve(agent=name, overrides=[f"{name}.hidden=[8, 8]",
+                                            f"{name}.critic_layer_norm={str(critic).lower()}",
+                                            f"{name}.actor_layer_norm={str(actor).lower()}"])
+    agent = AGENTS[name].from_config(config, __import__("envs").make("dc_motor"))
+    state = jax.eval_shape(agent.init, jax.random.key(0), hyperparameters(config)[name])
+    # a scale and an offset per block of 2 (the twin critics' stacked on one axis)
+    assert layer_norms(state.critic_params) == 2 * 2 * critic
+    assert layer_norms(state.actor_params) == 2 * 2 * actor
+
+
+def test_a_run_trains_with_layer_norm_everywhere(tiny_overrides):
+    """SAC with LayerNorm in the critics and the actor runs the whole program."""
+    config = resolve(overrides=[*tiny_overrides, "sac.critic_layer_norm=true",
+                                "sac.actor_layer_norm=true"], steps=400, seeds=1)
+    state, metrics = jax.jit(make_train(config).train)(run_keys(config),
+                                                       stack_hyperparameters(config))
+    assert layer_norms(state.runs.agent.critic_params) == 4
+    assert layer_norms(state.runs.agent.actor_params) == 4
+    for name in ("sac/critic_loss", "sac/actor_loss", "coverage"):
+        assert np.all(np.isfinite(metrics[name])), name
