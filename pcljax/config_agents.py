@@ -6,7 +6,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pcljax.config_fields import require, traced
+from pcljax.config_fields import Condition, require, traced
+
+#: the learning-rate schedules of the agents' optimisers (`optim.LearningRate`)
+LR_SCHEDULES = ("constant", "cosine", "linear")
+DECAYING = Condition(lambda c: getattr(c, c.agent).lr_schedule != "constant",
+                     "lr_schedule cosine or linear")
 
 
 @dataclass(frozen=True)
@@ -42,6 +47,33 @@ class AgentConfig:
     """
     gradient_steps: int = 1
     """Gradient updates per agent update call."""
+    actor_ema_rate: float = traced(1.0)
+    """Rate r of an exponential moving average of the actor's parameters.
+
+    Updated after every agent update (avg <- (1 - r) avg + r actor): coverage
+    evaluations, `pcljax eval` and the checkpoints' policy use the average. 1: no average
+    (none is kept, the state and the metrics are those of a run without it); any run of a
+    batch below 1 keeps one for every run of it.
+    """
+    lr_schedule: str = "constant"
+    """The learning rate of the agent's optimisers over the run's agent updates.
+
+    "constant" (`learning_rate` throughout), or a decay from `learning_rate` to
+    `lr_floor` x `learning_rate` at the run's last update, "cosine" or "linear" (optax's
+    `cosine_decay_schedule`, `linear_schedule`).
+    """
+    lr_floor: float | None = traced(None, DECAYING)
+    """The fraction of `learning_rate` a decaying `lr_schedule` ends at, in [0, 1].
+
+    Required by one.
+    """
+    critic_layer_norm: bool = False
+    """LayerNorm in the critics' hidden blocks: Dense -> LayerNorm -> ReLU.
+
+    Source: JaxGCRL's `use_ln`, BRO, SimBa.
+    """
+    actor_layer_norm: bool = False
+    """The same in the actor's hidden blocks."""
 
     def check(self, name: str, capacity: int) -> None:
         """Refuse values that cannot run (`name`: the section; `capacity`: the replay's);
@@ -60,6 +92,17 @@ class AgentConfig:
         require(self.train_every > 0, f"{name}.train_every must be > 0, got {self.train_every}")
         require(self.gradient_steps > 0,
                 f"{name}.gradient_steps must be > 0, got {self.gradient_steps}")
+        require(0 < self.actor_ema_rate <= 1,
+                f"{name}.actor_ema_rate must be in (0, 1] (1: no average), got "
+                f"{self.actor_ema_rate}")
+        require(self.lr_schedule in LR_SCHEDULES,
+                f"{name}.lr_schedule must be {', '.join(LR_SCHEDULES[:-1])} or "
+                f"{LR_SCHEDULES[-1]}, got {self.lr_schedule!r}")
+        require(self.lr_schedule == "constant" or self.lr_floor is not None,
+                f"{name}.lr_schedule {self.lr_schedule} needs {name}.lr_floor, the fraction "
+                "of learning_rate it decays to")
+        require(self.lr_floor is None or 0 <= self.lr_floor <= 1,
+                f"{name}.lr_floor must be in [0, 1], got {self.lr_floor}")
         require(self.batch_size <= capacity,
                 f"{name}.batch_size ({self.batch_size}) is larger than replay.capacity "
                 f"({capacity})")

@@ -36,11 +36,12 @@ class Condition(NamedTuple):
     needs: str
 
 
-def traced(default: float, when: Condition | None = None) -> Any:
+def traced(default: float | None, when: Condition | None = None) -> Any:
     """A numeric hyperparameter that enters the compiled program as a traced value (so
     runs that differ in it share one program: `vary`, sweeps); `when`: the static
     setting it needs to act, beyond its section's (an agent's section acts while that
-    agent is in use, another section while its `WHEN` holds; read by `pcljax.traced`)."""
+    agent is in use, another section while its `WHEN` holds; read by `pcljax.traced`).
+    A None default is unset: its section's `check` requires a value where it acts."""
     return field(default=default, metadata={"traced": True, "when": when})
 
 

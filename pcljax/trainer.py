@@ -27,13 +27,14 @@ import jax.numpy as jnp
 
 import envs
 from pcljax import schedule as sched
-from pcljax.agent import agent_config, make_agent
+from pcljax.agent import agent_config, averages_actor, evaluated_actor, make_agent
 from pcljax.boundary import episode_boundaries, goal_policy, where_tree
 from pcljax.config import TrainConfig
 from pcljax.config_fields import ConfigError
 from pcljax.curriculum import Policy, make_curriculum
 from pcljax.evaluate import Episodes, Evaluate, make_evaluate
 from pcljax.execution import in_turn, sequential_updates
+from pcljax.optim import LearningRate
 from pcljax.runs import run_keys, run_table, shard_runs, stack_hyperparameters
 from pcljax.state import RunState, TrainState, init_run
 from pcljax.step import step_run
@@ -77,6 +78,8 @@ class Trainer:
         #: the agent's config section; `agent.name` names it, and its group of `hp`
         self.settings = settings = agent_config(config)
         self.agent = make_agent(config, env)
+        #: whether the agent states keep a moving average of the actor (evaluation's)
+        self.average_actor = averages_actor(config)
         self.curriculum = make_curriculum(config, env)
         # learning starts after the random warm-up, once a batch can be drawn
         self.learning_starts = max(settings.warmup_steps, settings.batch_size)
@@ -92,18 +95,28 @@ class Trainer:
             self.curriculum_calls[group] = method
             self.periods[group], model_updates[method] = schedule(
                 every, E, f"curriculum {method} every")
+        per_call = agent_updates * settings.gradient_steps
+        #: the agent updates of each run over `steps` (the learning-rate schedule's span)
+        self.agent_updates = per_call * self._agent_calls(agent_period)
         self.updates = Updates(
-            env, self.agent, self.curriculum, settings.batch_size,
-            agent_updates * settings.gradient_steps, model_updates,
+            env, self.agent, self.curriculum, settings.batch_size, per_call, model_updates,
             # HER's relabelling is compiled in if any run of the batch relabels
             any(c.replay.her_ratio > 0 for _, c in variants(config)),
-            sequential_updates(config))
+            sequential_updates(config), LearningRate(settings.lr_schedule, self.agent_updates))
         self.iterations_per_eval = config.eval_every // E
         self.evaluate = make_evaluate(env, self.evaluation_policy)
         heldout = env.heldout_goals() if config.heldout else None
         #: the evaluation on the env's held-out goals (None: off, or the env has none)
         self.evaluate_heldout = (None if heldout is None
                                  else make_evaluate(env, self.evaluation_policy, heldout))
+
+    def _agent_calls(self, period: int) -> int:
+        """The agent's update calls in a run: at every `period`-th loop iteration i
+        (1-based, `steps` / num_envs of them) whose env steps i x num_envs reach
+        `learning_starts`."""
+        E = self.config.num_envs
+        first = max(1, -(-self.learning_starts // E))
+        return max(0, math.ceil(self.config.steps / E) // period - (first - 1) // period)
 
     # ------------------------------------------------------------------- pieces
     def evaluation_policy(self, policy: tuple, x: jax.Array, key: jax.Array) -> jax.Array:
@@ -114,6 +127,13 @@ class Trainer:
             return self.agent.deterministic_action(actor_params, x)
         return self.agent.explore(actor_params, x, exploration, key)
 
+    def evaluated_policy(self, runs: RunState, episodes: int) -> tuple:
+        """Per run (leading axis), the `policy` of `evaluation_policy` for `episodes`
+        evaluation episodes: the actor it evaluates (its average where one is kept:
+        `agent.evaluated_actor`) and the frozen behaviour noise."""
+        return (evaluated_actor(runs.agent), self.frozen_exploration(runs.exploration,
+                                                                     episodes))
+
     @staticmethod
     def frozen_exploration(exploration: Any, episodes: int) -> Any:
         """Per run (leading axis), its first env's noise state for every evaluation
@@ -123,11 +143,9 @@ class Trainer:
             leaf[:, :1], (leaf.shape[0], episodes, *leaf.shape[2:])), exploration)
 
     def evaluate_all(self, evaluation: Evaluate, runs: RunState, keys: jax.Array) -> Episodes:
-        """`evaluation` of every run's evaluation policy (its actor and, for an exploring
-        evaluation, its behaviour noise frozen), one key per run."""
-        policy = (runs.agent.actor_params,
-                  self.frozen_exploration(runs.exploration, evaluation.episodes))
-        return jax.vmap(evaluation)(policy, keys)
+        """`evaluation` of every run's evaluated policy (`evaluated_policy`), one key per
+        run."""
+        return jax.vmap(evaluation)(self.evaluated_policy(runs, evaluation.episodes), keys)
 
     def policy(self, actor_params: dict) -> Policy:
         """The deterministic goal-conditioned policy a curriculum scores goals with."""
@@ -165,7 +183,7 @@ class Trainer:
                               "stack_hyperparameters(config)")
         runs = jax.vmap(lambda key, hp: init_run(
             self.env, self.agent, self.curriculum, self.config.num_envs,
-            self.capacity_per_env, key, hp))(keys, hp)
+            self.capacity_per_env, key, hp, self.average_actor))(keys, hp)
         return TrainState(runs, jnp.zeros((), jnp.int32))
 
     # ---------------------------------------------------------------- iteration
