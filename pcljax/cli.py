@@ -254,7 +254,7 @@ def sweep(
     options: dict,
     study: Annotated[str, typer.Option(help="Study name in the storage.")] = "pcljax",
     storage: Annotated[str, typer.Option(
-        help="Optuna storage: an RDB URL (sqlite:///sweep.db, postgresql://...) or "
+        help="Optuna storage: an RDB URL (sqlite:///sweep.db, postgresql+psycopg://...) or "
              "journal:PATH. Processes sharing it work on one study.")
     ] = "sqlite:///pcljax-sweep.db",
     trials: Annotated[int, typer.Option(
@@ -269,6 +269,10 @@ def sweep(
     prune: Annotated[bool, typer.Option(
         help="Stop trials below the median coverage of finished ones.")] = True,
     sampler_seed: Annotated[int | None, typer.Option(help="Seed of the TPE sampler.")] = None,
+    stale_after: Annotated[float, typer.Option(
+        help="Seconds without a heartbeat after which a running trial counts as "
+             "abandoned (its worker died) and is queued again; heartbeats come every "
+             "tenth of it.")] = 300.0,
 ) -> None:
     """Tune hyperparameters with Optuna's TPE over the paper's bounds table; the
     objective is final coverage. Other values come from the config and options."""
@@ -283,31 +287,28 @@ def sweep(
     base = resolve_options(options)
     console = Console(stderr=True)
     try:
-        tuning.check_base(base, trials, batch, space)
+        tuning.check_base(base, trials, batch, space, stale_after)
         from pcljax.trainer import make_train
         make_train(base)  # refuses an unknown env/curriculum before the study is made
         opened = tuning.open_study(study, storage, base, space, prune, sampler_seed)
     except (ConfigError, ValueError) as error:
         fail(str(error))
-    console.print(f"study {study!r} in {storage}: "
+    console.print(f"study {study!r} in {tuning.shown(storage)}: "
                   f"{tuning.finished_trials(opened)} of {trials} trials finished")
     with stop_requests(console, "stopping after this chunk (unfinished trials are queued "
                        "again)") as stop:
         try:
-            tuning.sweep(base, opened, trials, batch, space, console.print, stop)
+            tuning.sweep(base, opened, trials, batch, space, console.print, stop, stale_after)
         except KeyboardInterrupt:
-            fail(f"interrupted; running trials are queued again in {storage}", code=130)
-    finished = tuning.finished_trials(opened)
-    if finished < trials and not stop.is_set():
-        console.print(f"{trials - finished} trial(s) are running in other processes (or "
-                      f"were left by one that died under {tuning.STALE_SECONDS:.0f} s ago)")
+            fail(f"interrupted; running trials are queued again in {tuning.shown(storage)}",
+                 code=130)
     if any(t.state == optuna.trial.TrialState.COMPLETE for t in opened.trials):
         best = opened.best_trial
         console.print(f"best: trial {best.number}, final coverage {best.value:.3f}")
         typer.echo(" ".join(f"--set '{item}'" for item in tuning.best_overrides(opened)))
     if stop.is_set():
         console.print(f"stopped; continue with the same command (--study {study} "
-                      f"--storage {storage})")
+                      f"--storage {tuning.shown(storage)})")
         raise typer.Exit(130)
 
 

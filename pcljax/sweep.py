@@ -11,9 +11,10 @@ The study lives in an Optuna storage (an RDB URL such as `sqlite:///pcljax-sweep
 CLI's default, or `journal:PATH`, a journal file), so several processes or machines can work
 on one study and a stopped sweep continues where it was; workers started together on a
 new storage create it and the study once (`open_study` retries a creation another
-worker won). A trial that was running when
-its process died is queued again (by any worker, before it asks for more trials) once
-its heartbeat is `STALE_SECONDS` old.
+worker won). A worker returns when the study has its trials, waiting for those that
+run in other workers. A trial that was running when its process died is queued again
+(by any worker, before it asks for more trials) once its heartbeat is `stale_after`
+seconds old (`STALE_SECONDS` by default; heartbeats come every tenth of it).
 """
 
 from __future__ import annotations
@@ -35,9 +36,8 @@ from pcljax.summary import divergence
 from pcljax.traced import TRACED, inactive_reason
 from pcljax.trainer import make_train
 
-#: seconds between a running trial's heartbeats, and the age at which a running trial
-#: counts as abandoned (its process died) and is retried
-HEARTBEAT_SECONDS = 30.0
+#: the default age (seconds) of its last heartbeat at which a running trial counts as
+#: abandoned (its process died) and is retried; a running trial beats every tenth of it
 STALE_SECONDS = 300.0
 #: tries at opening a storage and its study while other workers create them, and the
 #: longest pause (seconds, drawn at random) between two tries
@@ -133,9 +133,21 @@ def shape_key(config: TrainConfig) -> str:
 
 
 # ----------------------------------------------------------------------- storage
+def shown(url: str) -> str:
+    """A storage URL as printed: an RDB URL's password hidden."""
+    if url.startswith("journal:") or "://" not in url:
+        return url
+    import sqlalchemy
+
+    try:
+        return sqlalchemy.engine.make_url(url).render_as_string(hide_password=True)
+    except sqlalchemy.exc.ArgumentError:  # not a URL SQLAlchemy reads: nothing to hide
+        return url
+
+
 def open_storage(url: str):
-    """An Optuna storage: an RDB URL (`sqlite:///sweep.db`, `postgresql://...`) or
-    `journal:PATH` (a journal file, for file systems several machines share)."""
+    """An Optuna storage: an RDB URL (`sqlite:///sweep.db`, `postgresql+psycopg://...`)
+    or `journal:PATH` (a journal file, for file systems several machines share)."""
     import optuna
 
     if url.startswith("journal:"):
@@ -148,12 +160,16 @@ def open_storage(url: str):
             raise ConfigError(f"cannot open storage {url}: {error}") from None
     if "://" not in url:
         raise ConfigError(f"storage {url!r} is neither an RDB URL (sqlite:///sweep.db, "
-                          "postgresql://...) nor journal:PATH")
+                          "postgresql+psycopg://...) nor journal:PATH")
     try:
         return optuna.storages.RDBStorage(url)
+    except ImportError:  # the URL's database driver
+        raise ConfigError(f"cannot open storage {shown(url)}: its database driver is not "
+                          "installed (PostgreSQL: pip install 'pcljax[postgres]' and a "
+                          "postgresql+psycopg:// URL)") from None
     except Exception as error:  # noqa: BLE001 - SQLAlchemy's many errors: report, refuse
         first = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
-        raise ConfigError(f"cannot open storage {url}: {first}") from error
+        raise ConfigError(f"cannot open storage {shown(url)}: {first}") from error
 
 
 def _created_meanwhile(error: BaseException) -> bool:
@@ -193,7 +209,7 @@ def open_study(name: str, storage_url: str, base: TrainConfig, space: str, pruni
             if attempt == OPEN_ATTEMPTS - 1 or not _created_meanwhile(error):
                 if isinstance(error, ConfigError):
                     raise
-                raise ConfigError(f"cannot open study {name!r} in {storage_url}: "
+                raise ConfigError(f"cannot open study {name!r} in {shown(storage_url)}: "
                                   f"{str(error).splitlines()[0]}") from None
             time.sleep(random.uniform(0, OPEN_PAUSE))
     setup = {"base_config": to_dict(base), "space": space}
@@ -202,13 +218,14 @@ def open_study(name: str, storage_url: str, base: TrainConfig, space: str, pruni
         if stored is None:
             study.set_user_attr(key, value)
         elif stored != value:
-            raise ConfigError(f"study {name!r} in {storage_url} was made with another "
+            raise ConfigError(f"study {name!r} in {shown(storage_url)} was made with another "
                               f"{key.replace('_', ' ')}; give another --study name")
     return study
 
 
-def retry_abandoned(study, now: float | None = None) -> int:
-    """Fail the running trials whose heartbeat is older than `STALE_SECONDS` (their
+def retry_abandoned(study, now: float | None = None,
+                    stale_after: float = STALE_SECONDS) -> int:
+    """Fail the running trials whose heartbeat is older than `stale_after` seconds (their
     process died) and queue their values again; return how many. A trial another
     worker retries at the same moment is left to it."""
     from optuna.trial import TrialState
@@ -217,7 +234,7 @@ def retry_abandoned(study, now: float | None = None) -> int:
     retried = 0
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         beat = trial.user_attrs.get("heartbeat", trial.datetime_start.timestamp())
-        if now - beat > STALE_SECONDS:
+        if now - beat > stale_after:
             try:
                 study.tell(trial.number, state=TrialState.FAIL)
             except (ValueError, RuntimeError):  # finished meanwhile, by its owner or a peer
@@ -237,11 +254,11 @@ def finished_trials(study) -> int:
 
 class AskedTrials:
     """The trials one worker asked for: heartbeats on those not yet told (a thread,
-    every `HEARTBEAT_SECONDS`), one `tell` each, and on leaving, the untold ones failed
+    every `heartbeat` seconds), one `tell` each, and on leaving, the untold ones failed
     and queued again with their values (they were stopped or broke off)."""
 
-    def __init__(self, study, trials: list):
-        self.study, self.trials = study, trials
+    def __init__(self, study, trials: list, heartbeat: float = STALE_SECONDS / 10):
+        self.study, self.trials, self.heartbeat = study, trials, heartbeat
         self.told: set[int] = set()
         self.counted = 0  # complete or pruned, told by this worker
         self.lock = threading.Lock()
@@ -258,7 +275,7 @@ class AskedTrials:
                         trial.set_user_attr("heartbeat", time.time())
                     except (ValueError, RuntimeError):  # finished by a peer's retry
                         self.told.add(trial.number)
-            if self.stopped.wait(HEARTBEAT_SECONDS):
+            if self.stopped.wait(self.heartbeat):
                 return
 
     def tell(self, trial, **outcome) -> None:
@@ -349,38 +366,54 @@ def train_group(asked: AskedTrials, program: Program, trials: list,
         log(f"trial {trials[i].number}: coverage {curves[i][-1][1]:.3f}")
 
 
-def check_base(base: TrainConfig, trials: int, batch: int, space: str) -> None:
+def check_base(base: TrainConfig, trials: int, batch: int, space: str,
+               stale_after: float = STALE_SECONDS) -> None:
     """Refuse a sweep that cannot run (ConfigError)."""
     if base.vary:
         raise ConfigError("a sweep chooses the hyperparameters itself: drop vary")
     if trials < 1 or batch < 1:
         raise ConfigError(f"trials and batch must be >= 1, got {trials} and {batch}")
+    if not 0 < stale_after < float("inf"):
+        raise ConfigError(f"stale-after must be a positive number of seconds, got "
+                          f"{stale_after}")
     if not search_space(base, space):
         raise ConfigError(f"the {space} space has nothing that acts in this config")
 
 
 def sweep(base: TrainConfig, study, trials: int, batch: int = 4, space: str = "paper",
-          log: Callable[[str], None] = print, stop: threading.Event | None = None) -> int:
+          log: Callable[[str], None] = print, stop: threading.Event | None = None,
+          stale_after: float = STALE_SECONDS) -> int:
     """Ask and train trials `batch` at a time until the study's finished (complete or
-    pruned) trials plus those running in other workers reach `trials` (or `stop` is set;
-    the interrupted trials are queued again with their values). Returns the number of
-    trials this call finished."""
+    pruned) trials reach `trials` (or `stop` is set; the interrupted trials are queued
+    again with their values). No more are asked than `trials` less those finished and
+    those running in other workers; while only those are left, it waits for them. A
+    running trial whose heartbeat is `stale_after` seconds old (its worker died) is
+    queued again (`retry_abandoned`). Returns the number of trials this call finished."""
     from optuna.trial import TrialState
 
-    check_base(base, trials, batch, space)
+    check_base(base, trials, batch, space, stale_after)
     stop = stop or threading.Event()
     params = search_space(base, space)
     programs: dict[str, Program] = {}
-    counted = 0
+    counted, waiting = 0, False
     while not stop.is_set():
-        retried = retry_abandoned(study)
+        retried = retry_abandoned(study, stale_after=stale_after)
         if retried:
             log(f"{retried} abandoned trial(s) queued again")
         running = len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
-        wanted = min(batch, trials - finished_trials(study) - running)
-        if wanted <= 0:
+        finished = finished_trials(study)
+        wanted = min(batch, trials - finished - running)
+        if finished >= trials:
             break
-        with AskedTrials(study, [study.ask() for _ in range(wanted)]) as asked:
+        if wanted <= 0:  # the rest run in other workers: wait until they end or go stale
+            if not waiting:
+                log(f"waiting for {running} trial(s) running in other workers")
+            waiting = True
+            stop.wait(stale_after / 10)
+            continue
+        waiting = False
+        with AskedTrials(study, [study.ask() for _ in range(wanted)],
+                         stale_after / 10) as asked:
             groups: dict[str, list] = {}
             for trial in asked.trials:
                 try:  # a combination the bounds allow but this config cannot run

@@ -1,5 +1,6 @@
 """`pcljax sweep`: Optuna studies in a storage, batched trials, pruning, resuming."""
 
+import importlib.util
 import json
 import threading
 import time
@@ -214,6 +215,13 @@ def test_study_refuses_another_base_config_or_storage(base, tmp_path):
         sweep.open_study("s", url, base, "paper", pruning=True)
     with pytest.raises(ConfigError, match="neither an RDB URL"):
         sweep.open_storage(str(tmp_path / "sweep.db"))
+    # a driver that is not installed (psycopg2: the postgres extra brings psycopg 3)
+    if importlib.util.find_spec("psycopg2") is None:
+        with pytest.raises(ConfigError, match=r"storage postgresql\+psycopg2://u:\*\*\*@h/db: "
+                           r"its database driver is not installed \(PostgreSQL: pip install"):
+            sweep.open_storage("postgresql+psycopg2://u:secret@h/db")
+    assert sweep.shown("postgresql+psycopg://u:secret@h:5432/db") == \
+        "postgresql+psycopg://u:***@h:5432/db"
 
 
 def test_cli_sweep_on_a_journal_file(tmp_path, tiny_overrides):
@@ -232,6 +240,11 @@ def test_cli_sweep_on_a_journal_file(tmp_path, tiny_overrides):
     assert json.loads(json.dumps(study.user_attrs["base_config"]))["steps"] == STEPS
     refused = CliRunner().invoke(app, ["sweep", "--storage", "nowhere", "--steps", "800"])
     assert refused.exit_code == 2 and "neither an RDB URL" in refused.output
+    for stale in ("0", "-5", "inf"):
+        refused = CliRunner().invoke(app, ["sweep", "--storage", f"journal:{journal}",
+                                           "--stale-after", stale])
+        assert refused.exit_code == 2, refused.output
+        assert "stale-after must be a positive number of seconds" in refused.stderr
 
 
 def test_traced_values_are_those_declared_on_their_fields():
