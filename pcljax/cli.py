@@ -138,6 +138,17 @@ def resolve_options(options: dict):
         fail(str(error))
 
 
+def wandb_choice(project: str | None) -> str | None:
+    """--wandb as given; refuses it when wandb is missing or the project name empty."""
+    from pcljax.wandb_log import available
+
+    if project is not None and not project.strip():
+        fail("--wandb needs a project name")
+    if project is not None and not available():
+        fail("--wandb needs wandb: pip install 'pcljax[wandb]'")
+    return project
+
+
 def tensorboard_choice(tensorboard: bool | None) -> bool | None:
     """--tensorboard as given; refuses it when tensorboardX is missing."""
     from pcljax.runner import tensorboard_available
@@ -202,6 +213,9 @@ def train(
         "--tensorboard/--no-tensorboard",
         help="TensorBoard events in RUN/tensorboard (default: if tensorboardX is installed).")
     ] = None,
+    wandb: Annotated[str | None, typer.Option(
+        metavar="PROJECT", help="Also log to this Weights & Biases project (the wandb "
+        "extra; WANDB_MODE=offline keeps it in RUN/wandb).")] = None,
     cpu_devices: Annotated[int | None, typer.Option(
         help="JAX devices the CPU is split into, the runs sharded over them (default: "
              "the most, up to the cores, that divide the runs; one where the agent's "
@@ -216,6 +230,7 @@ def train(
     from pcljax.config import ConfigError
 
     tensorboard = tensorboard_choice(tensorboard)
+    wandb = wandb_choice(wandb)
     if resume is not None:
         given = [option_flag(name) for name, value in {**options, "out": out}.items()
                  if value is not None and value != []] + (["--overwrite"] if overwrite else [])
@@ -225,7 +240,8 @@ def train(
             cfg = io.open_run(resume)
             split_cpu(cpu_devices, cfg.runs, cfg)
             with stops_reported(resume):
-                records = runner.resume(resume, progress=progress, tensorboard=tensorboard)
+                records = runner.resume(resume, progress=progress, tensorboard=tensorboard,
+                                        wandb=wandb)
         except (io.RunDirError, ConfigError, ValueError) as error:
             fail(str(error))
     else:
@@ -242,7 +258,7 @@ def train(
             fail(str(error))
         with stops_reported(out):
             records = runner.run(cfg, out, overwrite=overwrite, progress=progress,
-                                 trainer=trainer, tensorboard=tensorboard)
+                                 trainer=trainer, tensorboard=tensorboard, wandb=wandb)
     if not runner.finished(cfg, records):
         raise typer.Exit(130)
 

@@ -36,7 +36,7 @@ from pcljax import replay as rb
 from pcljax.config import TrainConfig
 from pcljax.loop import Callback, ChunkResult, Program, drive
 from pcljax.runs import run_keys, run_table, shard_runs, stack_hyperparameters
-from pcljax.summary import divergence, metrics_record
+from pcljax.summary import divergence, metrics_record, scalars
 from pcljax.trainer import Trainer, make_train
 
 
@@ -81,16 +81,8 @@ class TensorBoard:
                                     purge_step=start_step + 1 if start_step else None)
 
     def log(self, record: dict) -> None:
-        scalars = {f"coverage/run{run}": value for run, value in enumerate(record["coverage"])}
-        for name, value in record.items():
-            if name not in ("step", "chosen_goals", "goal_outcomes"):
-                values = np.asarray(value if value is not None else np.nan, dtype=float)
-                finite = values[np.isfinite(values)]
-                key = name if values.ndim == 0 else f"{name}/mean"
-                scalars[key] = finite.mean() if finite.size else None
-        for tag, value in scalars.items():
-            if value is not None:  # metrics not defined in this chunk are left out
-                self.writer.add_scalar(tag, value, record["step"])
+        for tag, value in scalars(record).items():
+            self.writer.add_scalar(tag, value, record["step"])
         self.writer.flush()
 
     def close(self) -> None:
@@ -108,21 +100,23 @@ def tensorboard_available() -> bool:
 
 def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
         console: Console | None = None, progress: bool = True,
-        trainer: Trainer | None = None, tensorboard: bool | None = None) -> list[dict]:
+        trainer: Trainer | None = None, tensorboard: bool | None = None,
+        wandb: str | None = None) -> list[dict]:
     """Train `config.runs` runs (seeds x variants) into a new run folder `out`; return
     the metric records. A stop request ends it early with a checkpoint (see `resume`).
 
     `trainer`: an already built `make_train(config)`, to avoid building it twice.
     `tensorboard`: write TensorBoard events (None: when tensorboardX is installed).
+    `wandb`: log to this Weights & Biases project too (`pcljax.wandb_log`).
     Raises `DivergedError` when a loss or network turns non-finite."""
     out = io.prepare_run_dir(out, overwrite)
     trainer = trainer or make_train(config)
     io.create_run_dir(out, config, overwrite, run_table(config))
-    return _drive(config, Path(out), trainer, None, console, progress, tensorboard)
+    return _drive(config, Path(out), trainer, None, console, progress, tensorboard, wandb)
 
 
 def resume(out: str | Path, console: Console | None = None, progress: bool = True,
-           tensorboard: bool | None = None) -> list[dict]:
+           tensorboard: bool | None = None, wandb: str | None = None) -> list[dict]:
     """Continue the run in folder `out` from its newest checkpoint that restores to the
     end; return all its metric records. Records written after that checkpoint (by a
     killed run) are recomputed, so the result equals an uninterrupted run of the same
@@ -154,7 +148,8 @@ def resume(out: str | Path, console: Console | None = None, progress: bool = Tru
         kept = io.set_aside(out, skipped_step)
         console.print(f"skipped {why}; kept as {kept}, resuming from checkpoint {step}",
                       markup=False, soft_wrap=True)
-    return _drive(config, out, trainer, (state, step), console, progress, tensorboard)
+    return _drive(config, out, trainer, (state, step), console, progress, tensorboard,
+                  wandb)
 
 
 def restore(trainer: Trainer, out: Path) -> tuple[Any, int, list[tuple[int, str]]]:
@@ -177,33 +172,34 @@ def _remaining_chunks(trainer: Trainer, step: int) -> list[int]:
 
 def _drive(config: TrainConfig, out: Path, trainer: Trainer,
            restored: tuple[Any, int] | None, console: Console | None, progress: bool,
-           tensorboard: bool | None) -> list[dict]:
+           tensorboard: bool | None, wandb: str | None) -> list[dict]:
     """Train from scratch, or from a `restored` (state, env step)."""
     console = console or Console(stderr=True)
     with stop_requests(console) as stop:
         return _train_chunks(config, out, trainer, restored, console, progress,
-                             tensorboard, stop)
+                             tensorboard, wandb, stop)
 
 
 class FolderLog:
     """The callbacks of a run folder's loop (`loop.drive`), in order: refuse a diverged
-    chunk, write its record to the metrics file, to TensorBoard (if on), show it
+    chunk, write its record to the metrics file, to the trackers (TensorBoard, W&B:
+    those on), show it
     (progress bar and console) and checkpoint when one is due. Chunks donate their input
     state, so a run stopped by a fault goes back to its newest checkpoint, whose later
     records a resume recomputes."""
 
     def __init__(self, config: TrainConfig, out: Path, records: list[dict], stale: int,
-                 saved_step: int | None, board: TensorBoard | None, bar: Progress,
+                 saved_step: int | None, trackers: list, bar: Progress,
                  task: TaskID, stop: threading.Event):
         self.config, self.out, self.records, self.stop = config, out, records, stop
         self.stale, self.saved_step = stale, saved_step
         self.resume_step = saved_step
-        self.board, self.bar, self.task = board, bar, task
+        self.trackers, self.bar, self.task = trackers, bar, task
         self.train_seconds = 0.0
 
     def callbacks(self) -> list[Callback]:
-        board = [self.tensorboard] if self.board is not None else []
-        return [self.refuse_divergence, self.write_record, *board, self.show, self.checkpoint]
+        track = [self.track] if self.trackers else []
+        return [self.refuse_divergence, self.write_record, *track, self.show, self.checkpoint]
 
     def intact(self) -> str:
         """What a stopped run leaves to resume from."""
@@ -233,8 +229,9 @@ class FolderLog:
             raise io.WriteError(f"{io.fault_message(error)}; {self.intact()}") from None
         self.records.append(record)
 
-    def tensorboard(self, chunk: ChunkResult) -> None:
-        self.board.log(self.records[-1])
+    def track(self, chunk: ChunkResult) -> None:
+        for tracker in self.trackers:
+            tracker.log(self.records[-1])
 
     def show(self, chunk: ChunkResult) -> None:
         record = self.records[-1]
@@ -259,7 +256,8 @@ class FolderLog:
 
 def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer,
                   restored: tuple[Any, int] | None, console: Console, progress: bool,
-                  tensorboard: bool | None, stop: threading.Event) -> list[dict]:
+                  tensorboard: bool | None, wandb: str | None,
+                  stop: threading.Event) -> list[dict]:
     runs = config.runs
     hp = shard_runs(stack_hyperparameters(config), runs)
     # a chunk reuses its input's buffers: one copy of the state (replay included) on the
@@ -288,6 +286,13 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer,
     if tensorboard is None:
         tensorboard = tensorboard_available()
     board = TensorBoard(out, step) if tensorboard else None
+    tracker = None
+    if wandb is not None:
+        from pcljax.wandb_log import WandbLog
+
+        # what a stopped process logged is left out (a resume recomputes it alike)
+        logged = max((r["step"] for r in io.read_metrics(out)), default=None)
+        tracker = WandbLog(wandb, out, config, logged)
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[rate]} steps/s  coverage {task.fields[coverage]}"),
                TimeRemainingColumn()]
@@ -296,19 +301,24 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer,
         with Progress(*columns, console=console, disable=not progress) as bar:
             task = bar.add_task("train", total=config.steps, completed=step, rate="-",
                                 coverage="-")
-            folder = FolderLog(config, out, records, stale, resume_step, board, bar, task,
-                               stop)
+            folder = FolderLog(config, out, records, stale, resume_step,
+                               [t for t in (board, tracker) if t is not None], bar, task, stop)
             state, _, step = drive(program, state, hp, sizes, step, folder.callbacks(), stop)
         if folder.saved_step != step:  # stopped before the first chunk of a new run
             io.save_checkpoint(out, state, step)
+    except BaseException:
+        if tracker is not None:
+            tracker.finish([], failed=True)
+        raise
     finally:
         if board is not None:
             board.close()
     from pcljax import plots
 
-    if records:
-        plots.plot_coverage([out], out)
-        plots.plot_goals(out, out / "goals")
+    figures = [*plots.plot_coverage([out], out), *plots.plot_goals(out, out / "goals")] \
+        if records else []
+    if tracker is not None:
+        tracker.finish(figures)
     total = (step - start_step) * runs
     train_seconds = folder.train_seconds
     rate = f"{total / train_seconds:.0f}" if train_seconds else "-"

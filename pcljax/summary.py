@@ -107,3 +107,19 @@ def divergence(summary: dict) -> str | None:
             if step > 0 and (first is None or step < first[0]):
                 first = (int(step), name, run)
     return None if first is None else f"{first[1]} at env step {first[0]} of run {first[2]}"
+
+
+def scalars(record: dict) -> dict[str, float]:
+    """A metrics record's scalars as TensorBoard and W&B show them: coverage per run
+    (`coverage/run<k>`) and every other metric but the goal lists as its mean over the
+    finite values of its runs (`<metric>/mean` for per-run metrics); a metric with none
+    in this chunk is left out."""
+    out = {f"coverage/run{run}": value for run, value in enumerate(record["coverage"])
+           if value is not None}
+    for name, value in record.items():
+        if name not in ("step", "chosen_goals", "goal_outcomes"):
+            values = np.asarray(value if value is not None else np.nan, dtype=float)
+            finite = values[np.isfinite(values)]
+            if finite.size:
+                out[name if values.ndim == 0 else f"{name}/mean"] = float(finite.mean())
+    return out
