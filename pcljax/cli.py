@@ -139,13 +139,19 @@ def resolve_options(options: dict):
 
 
 def wandb_choice(project: str | None) -> str | None:
-    """--wandb as given; refuses it when wandb is missing or the project name empty."""
-    from pcljax.wandb_log import available
+    """--wandb as given; refuses it when wandb is missing, the project name empty or
+    W&B cannot log in."""
+    from pcljax.wandb_log import available, login_problem
 
-    if project is not None and not project.strip():
+    if project is None:
+        return None
+    if not project.strip():
         fail("--wandb needs a project name")
-    if project is not None and not available():
+    if not available():
         fail("--wandb needs wandb: pip install 'pcljax[wandb]'")
+    problem = login_problem()
+    if problem is not None:
+        fail(f"--wandb: {problem} (or set WANDB_MODE=offline)")
     return project
 
 

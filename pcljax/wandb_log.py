@@ -9,6 +9,7 @@ resume recomputes them to the same values). `WANDB_MODE=offline` keeps it all lo
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from pcljax import io
@@ -27,6 +28,20 @@ def available() -> bool:
     except ImportError:
         return False
     return True
+
+
+def login_problem() -> str | None:
+    """Why W&B could not log now (online, no API key: W&B's own line), or None (in a
+    terminal W&B asks for the key)."""
+    import wandb
+
+    if os.environ.get("WANDB_MODE") in ("offline", "disabled", "dryrun"):
+        return None
+    try:
+        wandb.login(verify=False)
+    except wandb.errors.Error as error:
+        return str(error).strip().splitlines()[0]
+    return None
 
 
 class WandbLog:

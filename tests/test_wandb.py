@@ -150,7 +150,19 @@ def test_a_resumed_run_continues_its_wandb_run(logged, tmp_path):
     assert history(resumed)[800]["coverage/mean"] == history(earlier)[800]["coverage/mean"]
 
 
-def test_wandb_without_a_project_is_refused(tmp_path):
-    result = CliRunner().invoke(app, ["train", "--out", str(tmp_path / "run"), "--wandb", " "])
+def test_wandb_without_a_project_or_a_login_is_refused(tmp_path, monkeypatch):
+    """Refused before anything is written: an empty project name; online W&B without an
+    API key."""
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["train", "--out", str(out), "--wandb", " "])
     assert result.exit_code == 2 and "--wandb needs a project name" in result.stderr
-    assert not (tmp_path / "run").exists()
+    monkeypatch.setenv("WANDB_MODE", "online")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.setenv("WANDB_CONFIG_DIR", str(tmp_path / "config"))
+    monkeypatch.setenv("NETRC", str(tmp_path / "netrc"))
+    result = CliRunner().invoke(app, ["train", "--out", str(out), "--wandb", "p"])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert lines[-1].startswith("pcljax: error: --wandb: No API key configured")
+    assert lines[-1].endswith("(or set WANDB_MODE=offline)")
+    assert not out.exists()
