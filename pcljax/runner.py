@@ -182,11 +182,10 @@ def _drive(config: TrainConfig, out: Path, trainer: Trainer,
 
 class FolderLog:
     """The callbacks of a run folder's loop (`loop.drive`), in order: refuse a diverged
-    chunk, write its record to the metrics file, to the trackers (TensorBoard, W&B:
-    those on), show it
-    (progress bar and console) and checkpoint when one is due. Chunks donate their input
-    state, so a run stopped by a fault goes back to its newest checkpoint, whose later
-    records a resume recomputes."""
+    chunk, write its record to the metrics file and to the trackers (TensorBoard, W&B:
+    those on, each with `log(record)`), show it (progress bar and console) and
+    checkpoint when one is due. Chunks donate their input state, so a run stopped by a
+    fault goes back to its newest checkpoint, whose later records a resume recomputes."""
 
     def __init__(self, config: TrainConfig, out: Path, records: list[dict], stale: int,
                  saved_step: int | None, trackers: list, bar: Progress,

@@ -114,11 +114,11 @@ def wait_for(condition, seconds: float, what: str) -> None:
 
 
 def test_two_workers_on_postgres_one_killed_mid_trial(postgres_url, tiny_overrides, tmp_path):
-    """Two worker processes start together on a new database. Worker A is killed
-    (SIGKILL) once its trial has reported an evaluation; its trial, left running, is
-    failed and queued again with its values by worker B once its heartbeat is stale
-    (B waits for it once the other trials are done), and B finishes the study: 3
-    finished trials, none counted twice, each with the coverage a sqlite sweep of the
+    """Two worker processes start together on a new database. The first whose trial
+    reports an evaluation is killed (SIGKILL); its trial, left running, is failed and
+    queued again with its values by the other once its heartbeat is stale (the other
+    waits for it once the remaining trials are done), and the other finishes the study:
+    3 finished trials, none counted twice, each with the coverage a sqlite sweep of the
     same values gets."""
     trials, stale_after = 3, 3.0
     base = resolve(overrides=tiny_overrides, steps=STEPS, seeds=2)
@@ -127,32 +127,39 @@ def test_two_workers_on_postgres_one_killed_mid_trial(postgres_url, tiny_overrid
     keys, hp = trial_batch([config])
     program = Program(make_train(config))
     program.compile_all(program.init(keys, hp), hp, program.trainer.chunk_sizes())
-    logs = [tmp_path / "a.log", tmp_path / "b.log"]
-    a, b = (worker(postgres_url, tiny_overrides, trials, stale_after, log) for log in logs)
+    logs = [tmp_path / "0.log", tmp_path / "1.log"]
+    workers = [worker(postgres_url, tiny_overrides, trials, stale_after, log) for log in logs]
     try:
-        study = None
+        study, killed_worker = None, None
 
-        def a_reported() -> bool:
-            nonlocal study
-            assert a.poll() is None, logs[0].read_text()
-            training = re.search(r"training trial\(s\) (\d+) ", logs[0].read_text())
-            if training is None:  # the study exists once a trial is asked
-                return False
-            study = study or optuna.load_study(study_name="s",
-                                               storage=sweep.open_storage(postgres_url))
-            return bool(study.get_trials(deepcopy=False)[int(training[1])].intermediate_values)
+        def one_reported() -> bool:
+            """Whether a worker's trial has reported an evaluation (it is then killed)."""
+            nonlocal study, killed_worker
+            for n, (process, log) in enumerate(zip(workers, logs, strict=True)):
+                assert process.poll() is None, log.read_text()
+                training = re.search(r"training trial\(s\) (\d+) ", log.read_text())
+                if training is None:  # the study exists once a trial is asked
+                    continue
+                study = study or optuna.load_study(study_name="s",
+                                                   storage=sweep.open_storage(postgres_url))
+                trial = study.get_trials(deepcopy=False)[int(training[1])]
+                if trial.intermediate_values:
+                    os.kill(process.pid, signal.SIGKILL)
+                    killed_worker = n
+                    return True
+            return False
 
-        wait_for(a_reported, 300, "worker A's first evaluation")
-        os.kill(a.pid, signal.SIGKILL)
-        a.wait(timeout=10)
-        b.wait(timeout=300)
+        wait_for(one_reported, 300, "a worker's first evaluation")
+        workers[killed_worker].wait(timeout=10)
+        other = workers[1 - killed_worker]
+        other.wait(timeout=300)
     finally:
-        for process in (a, b):
+        for process in workers:
             if process.poll() is None:
                 process.kill()
                 process.wait()
-    output = logs[1].read_text()
-    assert b.returncode == 0, output
+    output = logs[1 - killed_worker].read_text()
+    assert other.returncode == 0, output
     assert "1 abandoned trial(s) queued again" in output
     study = optuna.load_study(study_name="s", storage=sweep.open_storage(postgres_url))
     by_state = {s: [t for t in study.get_trials() if t.state == s] for s in TrialState}
