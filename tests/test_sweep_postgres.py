@@ -22,9 +22,6 @@ from optuna.trial import TrialState
 
 from pcljax import sweep
 from pcljax.config_files import resolve
-from pcljax.loop import Program
-from pcljax.runs import trial_batch
-from pcljax.trainer import make_train
 
 pytest.importorskip("psycopg", reason="needs the postgres extra: pip install 'pcljax[postgres]'")
 
@@ -121,12 +118,6 @@ def test_two_workers_on_postgres_one_killed_mid_trial(postgres_url, tiny_overrid
     3 finished trials, none counted twice, each with the coverage a sqlite sweep of the
     same values gets."""
     trials, stale_after = 3, 3.0
-    base = resolve(overrides=tiny_overrides, steps=STEPS, seeds=2)
-    # the trials' program compiled once here, into the compilation cache the workers share
-    config = sweep.trial_config(base, {"sac.learning_rate": 1e-4})
-    keys, hp = trial_batch([config])
-    program = Program(make_train(config))
-    program.compile_all(program.init(keys, hp), hp, program.trainer.chunk_sizes())
     logs = [tmp_path / "0.log", tmp_path / "1.log"]
     workers = [worker(postgres_url, tiny_overrides, trials, stale_after, log) for log in logs]
     try:
@@ -172,6 +163,7 @@ def test_two_workers_on_postgres_one_killed_mid_trial(postgres_url, tiny_overrid
     assert sweep.finished_trials(study) == trials
 
     # the same values trained by one process on sqlite
+    base = resolve(overrides=tiny_overrides, steps=STEPS, seeds=2)
     local = sweep.open_study("s", f"sqlite:///{tmp_path / 'sweep.db'}", base, "traced",
                              pruning=False)
     for trial in by_state[TrialState.COMPLETE]:
