@@ -171,6 +171,23 @@ def resolve_options(options: dict):
         fail(str(error))
 
 
+def wandb_choice(project: str | None) -> str | None:
+    """--wandb as given; refuses it when wandb is missing, the project name empty or
+    W&B cannot log in."""
+    from pcljax.wandb_log import available, login_problem
+
+    if project is None:
+        return None
+    if not project.strip():
+        fail("--wandb needs a project name")
+    if not available():
+        fail("--wandb needs wandb: pip install 'pcljax[wandb]'")
+    problem = login_problem()
+    if problem is not None:
+        fail(f"--wandb: {problem} (or set WANDB_MODE=offline)")
+    return project
+
+
 def tensorboard_choice(tensorboard: bool | None) -> bool | None:
     """--tensorboard as given; refuses it when tensorboardX is missing."""
     from pcljax.runner import tensorboard_available
@@ -235,6 +252,9 @@ def train(
         "--tensorboard/--no-tensorboard",
         help="TensorBoard events in RUN/tensorboard (default: if tensorboardX is installed).")
     ] = None,
+    wandb: Annotated[str | None, typer.Option(
+        metavar="PROJECT", help="Also log to this Weights & Biases project (the wandb "
+        "extra; WANDB_MODE=offline keeps it in RUN/wandb).")] = None,
     cpu_devices: Annotated[int | None, typer.Option(
         help="JAX devices the CPU is split into, the runs sharded over them (default: "
              "the most, up to the cores, that divide the runs; one where the agent's "
@@ -249,6 +269,7 @@ def train(
     from pcljax.config_fields import ConfigError
 
     tensorboard = tensorboard_choice(tensorboard)
+    wandb = wandb_choice(wandb)
     if resume is not None:
         given = [option_flag(name) for name, value in {**options, "out": out}.items()
                  if value is not None and value != []] + (["--overwrite"] if overwrite else [])
@@ -258,7 +279,8 @@ def train(
             cfg = io.open_run(resume)
             split_cpu(cpu_devices, cfg.runs, cfg)
             with stops_reported(resume):
-                records = runner.resume(resume, progress=progress, tensorboard=tensorboard)
+                records = runner.resume(resume, progress=progress, tensorboard=tensorboard,
+                                        wandb=wandb)
         except (io.RunDirError, ConfigError, ValueError) as error:
             fail(str(error))
     else:
@@ -275,7 +297,7 @@ def train(
             fail(str(error))
         with stops_reported(out):
             records = runner.run(cfg, out, overwrite=overwrite, progress=progress,
-                                 trainer=trainer, tensorboard=tensorboard)
+                                 trainer=trainer, tensorboard=tensorboard, wandb=wandb)
     if not runner.finished(cfg, records):
         raise typer.Exit(130)
 
@@ -287,7 +309,7 @@ def sweep(
     options: dict,
     study: Annotated[str, typer.Option(help="Study name in the storage.")] = "pcljax",
     storage: Annotated[str, typer.Option(
-        help="Optuna storage: an RDB URL (sqlite:///sweep.db, postgresql://...) or "
+        help="Optuna storage: an RDB URL (sqlite:///sweep.db, postgresql+psycopg://...) or "
              "journal:PATH. Processes sharing it work on one study.")
     ] = "sqlite:///pcljax-sweep.db",
     trials: Annotated[int, typer.Option(
@@ -302,6 +324,10 @@ def sweep(
     prune: Annotated[bool, typer.Option(
         help="Stop trials below the median coverage of finished ones.")] = True,
     sampler_seed: Annotated[int | None, typer.Option(help="Seed of the TPE sampler.")] = None,
+    stale_after: Annotated[float, typer.Option(
+        help="Seconds without a heartbeat after which a running trial counts as "
+             "abandoned (its worker died) and is queued again; heartbeats come every "
+             "tenth of it.")] = 300.0,
 ) -> None:
     """Tune hyperparameters with Optuna's TPE over the paper's bounds table; the
     objective is final coverage. Other values come from the config and options."""
@@ -316,31 +342,28 @@ def sweep(
     base = resolve_options(options)
     console = Console(stderr=True)
     try:
-        tuning.check_base(base, trials, batch, space)
+        tuning.check_base(base, trials, batch, space, stale_after)
         from pcljax.trainer import make_train
         make_train(base)  # refuses an unknown env/curriculum before the study is made
         opened = tuning.open_study(study, storage, base, space, prune, sampler_seed)
     except (ConfigError, ValueError) as error:
         fail(str(error))
-    console.print(f"study {study!r} in {storage}: "
+    console.print(f"study {study!r} in {tuning.shown(storage)}: "
                   f"{tuning.finished_trials(opened)} of {trials} trials finished")
     with stop_requests(console, "stopping after this chunk (unfinished trials are queued "
                        "again)") as stop:
         try:
-            tuning.sweep(base, opened, trials, batch, space, console.print, stop)
+            tuning.sweep(base, opened, trials, batch, space, console.print, stop, stale_after)
         except KeyboardInterrupt:
-            fail(f"interrupted; running trials are queued again in {storage}", code=130)
-    finished = tuning.finished_trials(opened)
-    if finished < trials and not stop.is_set():
-        console.print(f"{trials - finished} trial(s) are running in other processes (or "
-                      f"were left by one that died under {tuning.STALE_SECONDS:.0f} s ago)")
+            fail(f"interrupted; running trials are queued again in {tuning.shown(storage)}",
+                 code=130)
     if any(t.state == optuna.trial.TrialState.COMPLETE for t in opened.trials):
         best = opened.best_trial
         console.print(f"best: trial {best.number}, final coverage {best.value:.3f}")
         typer.echo(" ".join(f"--set '{item}'" for item in tuning.best_overrides(opened)))
     if stop.is_set():
         console.print(f"stopped; continue with the same command (--study {study} "
-                      f"--storage {storage})")
+                      f"--storage {tuning.shown(storage)})")
         raise typer.Exit(130)
 
 

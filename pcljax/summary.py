@@ -128,3 +128,21 @@ def divergence(summary: dict) -> str | None:
             if step > 0 and (first is None or step < first[0]):
                 first = (int(step), name, run)
     return None if first is None else f"{first[1]} at env step {first[0]} of run {first[2]}"
+
+
+def scalars(record: dict) -> dict[str, float]:
+    """A metrics record's scalars as TensorBoard and W&B show them: coverage and
+    held-out success per run (`coverage/run<k>`, `heldout_success/run<k>`) and every
+    other metric but the goal lists and per-goal evaluations as its mean over the finite
+    values of its runs (`<metric>/mean` for per-run metrics); a metric with none in this
+    chunk is left out."""
+    out = {f"{name}/run{run}": value
+           for name in ("coverage", "heldout_success") if name in record
+           for run, value in enumerate(record[name]) if value is not None}
+    for name, value in record.items():
+        if name not in ("step", "chosen_goals", "goal_outcomes", "evaluation"):
+            values = np.asarray(value if value is not None else np.nan, dtype=float)
+            finite = values[np.isfinite(values)]
+            if finite.size:
+                out[name if values.ndim == 0 else f"{name}/mean"] = float(finite.mean())
+    return out

@@ -273,7 +273,7 @@ def test_plot_overlays_runs(runner, finished_run, tmp_path):
     assert result.exit_code == 0, result.output
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == [
         "0-run-goals.pdf", "0-run-goals.png", "1-run-goals.pdf", "1-run-goals.png",
-        "coverage.pdf", "coverage.png"]
+        "coverage.pdf", "coverage.png", "heldout.pdf", "heldout.png"]
     assert snapshot(finished_run) == before  # with --out, the run folders are left alone
     empty = tmp_path / "empty"
     shutil.copytree(finished_run, empty)
@@ -407,7 +407,8 @@ def test_to_toml_writes_every_set_value_and_names_the_unset(name):
     without_none(data, "")
     assert tomllib.loads(text) == data
     if name is None:
-        assert unset == ["sac.target_entropy", "sac.gsde_redraw_every", "pcl.box_half_width",
+        assert unset == ["sac.lr_floor", "sac.target_entropy", "sac.gsde_redraw_every",
+                         "td3.lr_floor", "pcl.box_half_width",
                          "mega.refit_every", "mega.omega_every", "vds.hidden",
                          "vds.train_every"]
     header = f"# unset, so the default applies: {', '.join(unset)}" if unset else "env = "
