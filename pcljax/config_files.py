@@ -167,20 +167,57 @@ def merge(base: dict, override: dict) -> dict:
     return merged
 
 
+#: the deepest nesting of tables and lists a config file may have
+MAX_NESTING = 64
+
+
+def _depth(value: Any) -> int:
+    """How deep tables and lists nest in `value` (counted without recursion)."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, depth)
+            stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict)
+                                                  else item))
+    return deepest
+
+
+def _json_table(pairs: list[tuple[str, Any]]) -> dict:
+    """A JSON object as a dict, refusing a key given twice (as TOML does)."""
+    table: dict = {}
+    for key, value in pairs:
+        if key in table:
+            raise ConfigError(f"key {key!r} is given twice")
+        table[key] = value
+    return table
+
+
 def load_file(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
     """Parse a TOML or JSON config file (or a packaged config by name) into a dict
     (not yet validated). `extends = "name"` (or a list of names) in a file lays it over
     those configs, in order: packaged names, or paths relative to the file."""
     path = find_config(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ConfigError(f"cannot read config file {path}: {error.strerror} (packaged "
                           f"configs: {', '.join(packaged_configs())})") from None
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"config file {path} is not UTF-8 text (byte {error.start}: "
+                          f"{error.object[error.start:error.start + 1]!r})") from None
     try:
-        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+        data = (json.loads(text, object_pairs_hook=_json_table) if path.suffix == ".json"
+                else tomllib.loads(text))
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as error:
         raise ConfigError(f"malformed config file {path}: {error}") from None
+    except ConfigError as error:
+        raise ConfigError(f"malformed config file {path}: {error}") from None
+    except RecursionError:  # deeper than the parser's recursion takes
+        data = None
+    if data is None or _depth(data) > MAX_NESTING:
+        raise ConfigError(f"config file {path} nests its values more than {MAX_NESTING} "
+                          "deep")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a table of config values, got "
                           f"{type(data).__name__} {data!r}"[:200])

@@ -1,0 +1,42 @@
+"""Inputs a hostile user gives: config files that are not UTF-8, nest without end or
+repeat a key. Each is refused with one line and exit 2 before anything is written."""
+
+import pytest
+from typer.testing import CliRunner
+
+from pcljax.cli import app
+
+
+@pytest.fixture(scope="module")
+def runner():
+    return CliRunner()
+
+
+def refused(result, line: str) -> None:
+    """Exit 2 with `line` as the only line on stderr (no traceback)."""
+    assert result.exit_code == 2, result.output
+    assert result.stderr.splitlines() == [f"pcljax: error: {line}"], result.stderr
+
+
+@pytest.mark.parametrize("name, data, line", [
+    ("utf16.toml", "steps = 800\n".encode("utf-16"),
+     "config file {} is not UTF-8 text (byte 0: b'\\xff')"),
+    ("binary.json", b"{\"steps\": \x80\x81}",
+     "config file {} is not UTF-8 text (byte 10: b'\\x80')"),
+    ("deep.json", b"{\"env_options\": {\"a\": " + b"[" * 100000 + b"]" * 100000 + b"}}",
+     "config file {} nests its values more than 64 deep"),
+    ("deep.toml", b"[env_options]\na = " + b"[" * 100000 + b"]" * 100000 + b"\n",
+     "config file {} nests its values more than 64 deep"),
+    # parsed, but deep enough to exhaust the recursion of what reads it after
+    ("nested.json", b"{\"env_options\": {\"a\": " + b"[" * 900 + b"]" * 900 + b"}}",
+     "config file {} nests its values more than 64 deep"),
+    ("twice.json", b"{\"steps\": 800, \"sac\": {\"tau\": 0.1, \"tau\": 0.2}}",
+     "malformed config file {}: key 'tau' is given twice"),
+])
+def test_config_files_refused_in_one_line(runner, tmp_path, name, data, line):
+    """Before: a 73-line UnicodeDecodeError, a RecursionError of 1109 lines, and a JSON
+    key given twice silently resolved to its last value (TOML refuses it)."""
+    path = tmp_path / name
+    path.write_bytes(data)
+    refused(runner.invoke(app, ["config", "show", "--config", str(path)]),
+            line.format(path))
