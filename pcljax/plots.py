@@ -60,12 +60,19 @@ def plot_coverage(runs: list[Path], out: Path, per_seed: bool = True) -> list[Pa
     fig, ax, colors = coverage_axes()
     groups = [group for run in runs for group in coverage_groups(run)]
     for color, (label, steps, coverage) in zip(colors, groups, strict=False):
-        ax.plot(steps, coverage.mean(axis=1), color=color, label=label)
+        ax.plot(steps, coverage.mean(axis=1), color=color, label=label, marker=point(steps))
         ax.fill_between(steps, coverage.min(axis=1), coverage.max(axis=1), color=color,
                         alpha=0.2)
         if per_seed:
-            ax.plot(steps, coverage, color=color, alpha=0.35, linewidth=0.8)
+            ax.plot(steps, coverage, color=color, alpha=0.35, linewidth=0.8,
+                    marker=point(steps))
     return save_coverage(fig, ax, "coverage", out / "coverage")
+
+
+def point(steps: np.ndarray) -> str | None:
+    """The marker of a curve: a dot where it has one evaluation (a line of one point
+    draws nothing)."""
+    return "o" if len(steps) == 1 else None
 
 
 def coverage_axes():
@@ -105,7 +112,8 @@ def plot_interval_curves(groups: list[tuple[str, np.ndarray, np.ndarray]],
         if coverage.shape[1] < 2:
             raise ValueError(f"{label}: intervals need at least 2 seeds")
         iqm, band = stats.iqm_curve(coverage)
-        ax.plot(steps, iqm, color=color, label=f"{label} ({coverage.shape[1]} seeds)")
+        ax.plot(steps, iqm, color=color, label=f"{label} ({coverage.shape[1]} seeds)",
+                marker=point(steps))
         ax.fill_between(steps, band[0], band[1], color=color, alpha=0.2)
     return save_coverage(fig, ax, "coverage: IQM over seeds, 95% CI", out / "coverage-iqm")
 

@@ -1,9 +1,12 @@
 """Inputs a hostile user gives: config files that are not UTF-8, nest without end or
-repeat a key. Each is refused with one line and exit 2 before anything is written."""
+repeat a key. Each is refused with one line and exit 2 before anything is written;
+and a run of one evaluation still draws its curve."""
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from pcljax import plots
 from pcljax.cli import app
 
 
@@ -40,3 +43,18 @@ def test_config_files_refused_in_one_line(runner, tmp_path, name, data, line):
     path.write_bytes(data)
     refused(runner.invoke(app, ["config", "show", "--config", str(path)]),
             line.format(path))
+
+
+def test_a_run_of_one_evaluation_draws_a_point(tmp_path, monkeypatch):
+    """A curve of one evaluation is a dot (before: a line of one point, drawn as
+    nothing)."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text('{"step": 400, "coverage": [0.5, 0.25]}\n')
+    drawn = []
+    monkeypatch.setattr(plots, "save", lambda fig, stem: drawn.append(fig) or [])
+    plots.plot_coverage([run], tmp_path)
+    lines = drawn[0].axes[0].get_lines()
+    assert lines and all(line.get_marker() == "o" for line in lines)
+    assert np.allclose(lines[0].get_ydata(), [0.375])
+
