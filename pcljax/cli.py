@@ -162,14 +162,17 @@ def faults_reported() -> Iterator[None]:
 @contextlib.contextmanager
 def stops_reported(out: Path) -> Iterator[None]:
     """A diverged run exits 1, an interrupted one 130, each with its one line."""
-    from pcljax import runner
+    from pcljax import io, runner
 
     try:
         yield
     except runner.DivergedError as error:
         fail(str(error), code=1)
     except KeyboardInterrupt:
-        fail(f"interrupted; the newest checkpoint in {out} stays valid", code=130)
+        steps = io.checkpoint_steps(out)
+        fail(f"interrupted; checkpoint {steps[0]} in {out} stays valid" if steps else
+             f"interrupted before the first checkpoint: nothing to resume in {out}",
+             code=130)
 
 
 @contextlib.contextmanager
@@ -214,6 +217,7 @@ def train(
 
     from pcljax import io, runner
     from pcljax.config import ConfigError
+    from pcljax.sizes import TooLargeError
 
     tensorboard = tensorboard_choice(tensorboard)
     if resume is not None:
@@ -240,9 +244,12 @@ def train(
             trainer = make_train(cfg)  # refuses an unknown env/curriculum before writing
         except (ConfigError, io.RunDirError, ValueError) as error:
             fail(str(error))
-        with stops_reported(out):
-            records = runner.run(cfg, out, overwrite=overwrite, progress=progress,
-                                 trainer=trainer, tensorboard=tensorboard)
+        try:
+            with stops_reported(out):
+                records = runner.run(cfg, out, overwrite=overwrite, progress=progress,
+                                     trainer=trainer, tensorboard=tensorboard)
+        except (io.RunDirError, TooLargeError) as error:
+            fail(str(error))
     if not runner.finished(cfg, records):
         raise typer.Exit(130)
 

@@ -5,6 +5,7 @@ values of each run), `pcljax.json` (the version that wrote it), `metrics.jsonl` 
 record per evaluation), `checkpoints/<env step>/` (orbax, the newest two kept) and
 figures. It is never silently overwritten: `prepare_run_dir` refuses an existing
 non-empty folder unless asked to replace it, and replaces only a pcljax run folder.
+One process at a time writes a folder (`owned`: `pcljax.lock` holds the owner's pid).
 
 Faults of the disk (full, read-only, permission, name too long) surface as `OSError`
 naming the path (`WriteError` where orbax reports them in its own words), with no
@@ -14,12 +15,16 @@ partial checkpoint left behind and the previous one intact.
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import gc
 import json
 import logging
 import math
 import os
 import re
 import shutil
+import sys
+import time
 import warnings
 from collections.abc import Iterator
 from importlib.metadata import PackageNotFoundError, version
@@ -50,6 +55,10 @@ METRICS_FORMATS = (4, 5, 6, FOLDER_FORMAT)
 CHECKPOINTS_KEPT = 2
 #: what orbax names a checkpoint folder while it is being written
 PARTIAL_CHECKPOINT = ".orbax-checkpoint-tmp"
+#: how long a failed checkpoint write's leftovers are removed for (writes in flight end)
+PARTIAL_SETTLE_SECONDS = 0.5
+#: held (flock) by the process that writes the folder, with its pid inside
+LOCK_FILE = "pcljax.lock"
 
 
 def package_version() -> str:
@@ -93,11 +102,21 @@ def fault_message(error: OSError) -> str:
 def prepare_run_dir(path: str | Path, overwrite: bool = False) -> Path:
     """Check that `path` may receive a new run (call before writing anything):
     `overwrite` replaces only an empty folder or a pcljax run folder (one with
-    `pcljax.json`), never a folder of other files."""
+    `pcljax.json`), never a folder of other files, nor one another process writes."""
     path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise RunDirError(f"run folder {path} is a symbolic link to {os.readlink(path)}, "
+                          "which does not exist")
     if path.exists() and not path.is_dir():
         raise RunDirError(f"run folder {path} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()):
+    if (path / LOCK_FILE).exists():
+        os.close(_lock(path / LOCK_FILE))  # refuses a folder another process writes
+    return check_replaceable(path, overwrite)
+
+
+def check_replaceable(path: Path, overwrite: bool) -> Path:
+    """`prepare_run_dir`'s check of what the folder holds (by its owner, `owned`)."""
+    if path.is_dir() and any(p.name != LOCK_FILE for p in path.iterdir()):
         if not overwrite:
             raise RunDirError(f"run folder {path} is not empty (pass --overwrite to replace "
                               "it)")
@@ -107,12 +126,70 @@ def prepare_run_dir(path: str | Path, overwrite: bool = False) -> Path:
     return path
 
 
+@contextlib.contextmanager
+def owned(path: Path) -> Iterator[None]:
+    """Hold run folder `path` (created if missing) for this process meanwhile: an flock
+    on `path/pcljax.lock`, which holds this pid and is removed at the end. Raises
+    RunDirError naming the owner while another process holds it; a lock left by a
+    process that died is free, so it is taken over."""
+    path.mkdir(parents=True, exist_ok=True)
+    lock = path / LOCK_FILE
+    fd = _lock(lock)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            lock.unlink()
+        os.close(fd)
+
+
+def _lock(lock: Path) -> int:
+    """An open descriptor of `lock` holding its flock; RunDirError naming the pid the
+    file holds while another process holds the flock."""
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise RunDirError(f"run folder {lock.parent} is in use by process {owner} "
+                              f"({lock}); wait for it to end or stop it") from None
+        with contextlib.suppress(FileNotFoundError):
+            if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                return fd
+        os.close(fd)  # the owner removed the file as we opened it: take the new one
+
+
+def _empty(path: Path) -> None:
+    """Remove what `path` holds (not the folder itself: it may be the working folder,
+    or a symbolic link's target), but the lock of its owner."""
+    for entry in path.iterdir():
+        if entry.name == LOCK_FILE:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+
+
+def _sync_folder(path: Path) -> None:
+    """Flush `path`'s entries (new and renamed files) to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def create_run_dir(path: Path, config: TrainConfig, overwrite: bool = False,
                    runs: list[dict] | None = None) -> None:
     """Create the folder (emptying it if `overwrite`), write the resolved config, the
     table of runs and the version stamp."""
     if overwrite and path.is_dir():
-        shutil.rmtree(path)
+        _empty(path)
     path.mkdir(parents=True, exist_ok=True)
     # the stamp first: a folder left by a fault right after it is still ours to replace
     stamp = {"pcljax": package_version(), "format": FOLDER_FORMAT}
@@ -121,6 +198,7 @@ def create_run_dir(path: Path, config: TrainConfig, overwrite: bool = False,
     if runs is not None:
         write_atomic(path / RUNS_FILE, json.dumps(runs, indent=2) + "\n")
     (path / METRICS_FILE).touch()
+    _sync_folder(path)
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
@@ -133,6 +211,7 @@ def write_atomic(path: Path, data: str | bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        _sync_folder(path.parent)
     except OSError as error:
         with contextlib.suppress(OSError):
             tmp.unlink()
@@ -240,7 +319,8 @@ def _record(line: bytes) -> dict | None:
 def read_metrics(path: str | Path) -> list[dict]:
     """The metric records of a run folder. A last line cut short (no newline: a kill or
     a full disk during its write) is left out with a `TornMetricsWarning`; any other
-    line that is not a record raises RunDirError naming the file and the line."""
+    line that is not a record, or a record whose step does not follow the one before,
+    raises RunDirError naming the file and the line."""
     file = Path(path) / METRICS_FILE
     *lines, last = file.read_bytes().split(b"\n")
     records = []
@@ -249,15 +329,24 @@ def read_metrics(path: str | Path) -> list[dict]:
         if record is None:
             raise RunDirError(f"{file} line {number} is not a metrics record: "
                               f"{line[:60].decode(errors='replace')!r}")
-        records.append(record)
+        records.append(_in_order(record, records, file, number))
     if last:
         record = _record(last)
         if record is None:
             warnings.warn(f"{file} line {len(lines) + 1} is cut short (a kill or a full "
                           "disk during its write): left out", TornMetricsWarning, stacklevel=2)
         else:
-            records.append(record)
+            records.append(_in_order(record, records, file, len(lines) + 1))
     return records
+
+
+def _in_order(record: dict, before: list[dict], file: Path, number: int) -> dict:
+    """`record`, refused unless its step comes after the last of `before`."""
+    if before and not record["step"] > before[-1]["step"]:
+        raise RunDirError(f"{file} line {number}: step {record['step']} after step "
+                          f"{before[-1]['step']} (the steps must increase: did two "
+                          "processes write it?)")
+    return record
 
 
 def repair_metrics(path: Path) -> str | None:
@@ -309,15 +398,28 @@ def _manager(path: Path):
 
 @contextlib.contextmanager
 def _orbax_quiet() -> Iterator[None]:
-    """Orbax logs each failure of its writer threads with a traceback before raising it;
-    the caller reports the failure once, so those logs are held back meanwhile."""
-    logger = logging.getLogger("absl")
-    level = logger.level
-    logger.setLevel(logging.CRITICAL)
+    """Orbax logs each failure of its writer threads with a traceback before raising it,
+    the writes still in flight then report to the event loop it has closed (an
+    unraisable `RuntimeError: Event loop is closed` each), and asyncio logs the failed
+    write tasks it collects ("Task exception was never retrieved"); the caller reports
+    the failure once, so all are held back meanwhile."""
+    loggers = [logging.getLogger(name) for name in ("absl", "asyncio")]
+    levels, hook = [logger.level for logger in loggers], sys.unraisablehook
+
+    def unraisable(report) -> None:
+        if not (isinstance(report.exc_value, RuntimeError)
+                and str(report.exc_value) == "Event loop is closed"):
+            hook(report)
+
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+    sys.unraisablehook = unraisable
     try:
         yield
     finally:
-        logger.setLevel(level)
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
+        sys.unraisablehook = hook
 
 
 def _os_reason(error: BaseException) -> str | None:
@@ -356,20 +458,28 @@ def save_checkpoint(path: Path, state: Any, step: int) -> None:
     leaves = [np.asarray(x) for x in jax.device_get(leaves)]
     # orbax stores no zero-size arrays (MJX data has some); their shapes are in the meta
     tree = {str(i): x for i, x in enumerate(leaves) if x.size}
-    try:
-        with _orbax_quiet(), _manager(path) as manager:
-            manager.save(step, args=ocp.args.Composite(
-                state=ocp.args.StandardSave(tree),
-                meta=ocp.args.JsonSave({"step": step, "pcljax": package_version(),
-                                        "shapes": [list(x.shape) for x in leaves]})),
-                force=True)
-    except Exception as error:
-        reason = _os_reason(error)
-        remove_partial_checkpoints(path)
-        if reason is None:
-            raise
-        raise WriteError(f"cannot write checkpoint {step} in {path / CHECKPOINT_DIR}: "
-                         f"{reason}") from None
+    with _orbax_quiet():
+        try:
+            with _manager(path) as manager:
+                manager.save(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(tree),
+                    meta=ocp.args.JsonSave({"step": step, "pcljax": package_version(),
+                                            "shapes": [list(x.shape) for x in leaves]})),
+                    force=True)
+            return
+        except Exception as error:
+            failure = error
+            # the writes still in flight may create files again: remove until they end
+            deadline = time.monotonic() + PARTIAL_SETTLE_SECONDS
+            while time.monotonic() < deadline:
+                remove_partial_checkpoints(path)
+                time.sleep(0.05)
+            gc.collect()  # the failed write tasks, whose collection asyncio logs
+    reason = _os_reason(failure)
+    if reason is None:
+        raise failure
+    raise WriteError(f"cannot write checkpoint {step} in {path / CHECKPOINT_DIR}: "
+                     f"{reason}") from None
 
 
 def latest_checkpoint(path: Path) -> int | None:
@@ -416,36 +526,60 @@ def load_checkpoint(path: Path, template: Any, step: int | None = None) -> tuple
     return jax.tree.unflatten(treedef, arrays), step
 
 
-def load_newest_checkpoint(path: Path, template: Any) -> tuple[Any, int, list[tuple[int, str]]]:
-    """(state, env step, skipped) of the newest checkpoint that restores, where
-    `skipped` lists (step, why) of the newer ones that did not; raises the newest
-    one's RunDirError when none restores."""
-    steps = []
-    if (path / CHECKPOINT_DIR).is_dir():
-        with _manager(path) as manager:
-            steps = sorted(manager.all_steps(), reverse=True)
-    if not steps:
-        raise RunDirError(f"{path} has no checkpoint")
-    skipped: list[tuple[int, str]] = []
-    for step in steps:
-        try:
-            state, step = load_checkpoint(path, template, step)
-        except RunDirError as error:
-            skipped.append((step, str(error)))
-            continue
-        return state, step, skipped
+def checkpoint_steps(path: Path) -> list[int]:
+    """The env steps of the complete checkpoints of run folder `path`, newest first."""
+    if not (path / CHECKPOINT_DIR).is_dir():
+        return []
+    with _manager(path) as manager:
+        return sorted(manager.all_steps(), reverse=True)
+
+
+#: how often a reader lists the checkpoints again when a writer rotates away those it chose
+ROTATION_RETRIES = 3
+
+
+def load_newest_checkpoint(path: Path, template: Any, at_most: int | None = None
+                           ) -> tuple[Any, int, list[tuple[int, str]]]:
+    """(state, env step, skipped) of the newest checkpoint that restores, of those at
+    env step `at_most` or before where there are any; `skipped` lists (step, why) of
+    the newer ones that did not. A checkpoint that a running writer rotates away
+    meanwhile is no fault: the checkpoints are listed again. Raises the newest one's
+    RunDirError when none restores."""
+    for _ in range(ROTATION_RETRIES):
+        steps = checkpoint_steps(path)
+        if not steps:
+            raise RunDirError(f"{path} has no checkpoint")
+        steps = [s for s in steps if at_most is None or s <= at_most] or steps
+        skipped: list[tuple[int, str]] = []
+        rotated = False
+        for step in steps:
+            try:
+                with _orbax_quiet():
+                    state, step = load_checkpoint(path, template, step)
+            except RunDirError as error:
+                if (path / CHECKPOINT_DIR / str(step)).is_dir():
+                    skipped.append((step, str(error)))
+                else:
+                    rotated = True
+                continue
+            return state, step, skipped
+        if not rotated:
+            break
+    if not skipped:
+        raise RunDirError(f"the checkpoints of {path} were rotated away while they were "
+                          f"read, {ROTATION_RETRIES} times: try again")
     raise RunDirError(skipped[0][1] + (f" (and the {len(steps) - 1} older one(s) too)"
                                         if len(steps) > 1 else ""))
 
 
-def set_aside(path: Path, step: int) -> Path:
-    """Rename checkpoint `step` out of orbax's sight (`<step>.corrupt`), so that a
-    resumed run can write that step again and the files are kept for a look."""
+def set_aside(path: Path, step: int, why: str = "corrupt") -> Path:
+    """Rename checkpoint `step` out of orbax's sight (`<step>.<why>`), so that a resumed
+    run can write that step again and the files are kept for a look."""
     folder = path / CHECKPOINT_DIR
-    target = folder / f"{step}.corrupt"
+    target = folder / f"{step}.{why}"
     count = 1
     while target.exists():
         count += 1
-        target = folder / f"{step}.corrupt-{count}"
+        target = folder / f"{step}.{why}-{count}"
     os.rename(folder / str(step), target)
     return target

@@ -2,9 +2,12 @@
 between chunks only log, show progress, check for divergence and checkpoint.
 
 `run` starts a run folder, `resume` continues one from its newest checkpoint that
-restores. The first Ctrl-C (or SIGTERM) stops after the chunk in progress with a
-checkpoint of it; a second one stops at once, and the newest checkpoint on disk stays
-valid. A disk fault (`OSError`) stops the run with the newest checkpoint intact.
+restores; each holds the folder (`io.owned`) and first checks that the batch fits the
+devices' memory (`sizes`). During the first compile a Ctrl-C (or SIGTERM) ends the
+process at once (nothing is trained yet); after it, the first one stops after the
+chunk in progress with a checkpoint of it, a second one stops at once, and the newest
+checkpoint on disk stays valid. A disk fault (`OSError`) stops the run with the newest
+checkpoint intact.
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from pcljax import io
+from pcljax import io, sizes
 from pcljax import replay as rb
+from pcljax.agent import agent_config
 from pcljax.config import TrainConfig
 from pcljax.loop import Callback, ChunkResult, Program, drive
 from pcljax.runs import run_keys, run_table, shard_runs, stack_hyperparameters
@@ -64,6 +68,22 @@ def stop_requests(console: Console, notice: str = "stopping after this chunk (a 
     previous = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield requested
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+@contextlib.contextmanager
+def stops_at_once() -> Iterator[None]:
+    """Meanwhile SIGINT and SIGTERM take their default action, ending the process at
+    once: a compile runs in XLA, where no Python handler is called before it returns.
+    Outside the main thread nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, signal.SIG_DFL) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -114,11 +134,16 @@ def run(config: TrainConfig, out: str | Path, overwrite: bool = False,
 
     `trainer`: an already built `make_train(config)`, to avoid building it twice.
     `tensorboard`: write TensorBoard events (None: when tensorboardX is installed).
-    Raises `DivergedError` when a loss or network turns non-finite."""
+    Raises `DivergedError` when a loss or network turns non-finite, RunDirError when
+    another process holds `out`, `sizes.TooLargeError` (before the folder is written)
+    when the batch cannot fit the devices' memory."""
     out = io.prepare_run_dir(out, overwrite)
     trainer = trainer or make_train(config)
-    io.create_run_dir(out, config, overwrite, run_table(config))
-    return _drive(config, Path(out), trainer, None, console, progress, tensorboard)
+    sizes.check_training(trainer)
+    with io.owned(out):
+        io.check_replaceable(out, overwrite)  # again, now that no other process writes it
+        io.create_run_dir(out, config, overwrite, run_table(config))
+        return _drive(config, out, trainer, None, console, progress, tensorboard)
 
 
 def resume(out: str | Path, console: Console | None = None, progress: bool = True,
@@ -128,22 +153,34 @@ def resume(out: str | Path, console: Console | None = None, progress: bool = Tru
     killed run) are recomputed, so the result equals an uninterrupted run of the same
     seeds on the same number of devices.
 
-    Before it starts (each said in one line): a last metrics line cut short is cut off,
-    partial checkpoint folders of a killed write are removed, and newer checkpoints that
-    do not restore are set aside as `<step>.corrupt`."""
+    It starts from the newest checkpoint at or before the last whole record (a power
+    cut may keep a checkpoint and lose the record before it). Before it starts (each
+    said in one line): a last metrics line cut short is cut off, partial checkpoint
+    folders of a killed write are removed, newer checkpoints that do not restore are set
+    aside as `<step>.corrupt`, those past the last record as `<step>.unlogged` (the
+    resume writes them again), and records that no kept checkpoint can recompute are named. Raises
+    RunDirError while another process holds `out`."""
     out = Path(out)
     config = io.open_run(out)
-    console = console or Console(stderr=True)
+    with io.owned(out):
+        return _resume(config, out, console or Console(stderr=True), progress, tensorboard)
+
+
+def _resume(config: TrainConfig, out: Path, console: Console, progress: bool,
+            tensorboard: bool | None) -> list[dict]:
+    """`resume` of the folder this process holds."""
     if io.latest_checkpoint(out) is None:
         raise io.RunDirError(f"{out} has no checkpoint to resume from (it stopped before "
                              "its first; start it again with --out and --overwrite)")
     trainer = make_train(config)
-    state, step, skipped = restore(trainer, out)
-    if step >= config.steps:
-        raise io.RunDirError(f"the run in {out} is complete ({step} of {config.steps} steps)")
+    sizes.check_training(trainer)
     with warnings.catch_warnings():  # a torn last line is cut off and said below
         warnings.simplefilter("ignore", io.TornMetricsWarning)
-        io.read_metrics(out)  # refuses a malformed log before anything is changed
+        logged = io.read_metrics(out)  # refuses a malformed log before anything is changed
+    last = logged[-1]["step"] if logged else 0
+    state, step, skipped = restore(trainer, out, at_most=last)
+    if step >= config.steps:
+        raise io.RunDirError(f"the run in {out} is complete ({step} of {config.steps} steps)")
     repaired = io.repair_metrics(out)
     if repaired:
         console.print(repaired, markup=False, soft_wrap=True)
@@ -154,25 +191,39 @@ def resume(out: str | Path, console: Console | None = None, progress: bool = Tru
         kept = io.set_aside(out, skipped_step)
         console.print(f"skipped {why}; kept as {kept}, resuming from checkpoint {step}",
                       markup=False, soft_wrap=True)
+    for unlogged in io.checkpoint_steps(out):
+        if unlogged > max(step, last):
+            kept = io.set_aside(out, unlogged, "unlogged")
+            console.print(f"checkpoint {unlogged} is past the end of {io.METRICS_FILE} "
+                          f"(step {last}); kept as {kept}, resuming from checkpoint {step}",
+                          markup=False, soft_wrap=True)
+    ends = np.cumsum(trainer.chunk_sizes()) * config.num_envs
+    lost = [int(end) for end in ends if last < end <= step]
+    if lost:
+        console.print(f"the records of env steps {', '.join(map(str, lost))} are missing "
+                      f"from {out / io.METRICS_FILE} and cannot be recomputed (no "
+                      f"checkpoint at or before step {last} is kept)",
+                      markup=False, soft_wrap=True)
     return _drive(config, out, trainer, (state, step), console, progress, tensorboard)
 
 
-def restore(trainer: Trainer, out: Path) -> tuple[Any, int, list[tuple[int, str]]]:
+def restore(trainer: Trainer, out: Path, at_most: int | None = None
+            ) -> tuple[Any, int, list[tuple[int, str]]]:
     """(state, env step, skipped) of run folder `out`'s newest checkpoint that restores
-    (`io.load_newest_checkpoint`), in the structure `trainer.init` gives its config
-    (host arrays, not yet sharded)."""
+    (`io.load_newest_checkpoint`, at env step `at_most` or before where there is one),
+    in the structure `trainer.init` gives its config (host arrays, not yet sharded)."""
     config = trainer.config
     template = jax.eval_shape(trainer.init, run_keys(config), stack_hyperparameters(config))
-    return io.load_newest_checkpoint(out, template)
+    return io.load_newest_checkpoint(out, template, at_most)
 
 
 def _remaining_chunks(trainer: Trainer, step: int) -> list[int]:
     """Chunk sizes (loop iterations) after env step `step`, a chunk boundary."""
-    sizes, done = trainer.chunk_sizes(), step // trainer.config.num_envs
-    ends = np.cumsum([0, *sizes])
+    chunks, done = trainer.chunk_sizes(), step // trainer.config.num_envs
+    ends = np.cumsum([0, *chunks])
     if done not in ends:
         raise io.RunDirError(f"checkpoint step {step} is not at an evaluation boundary")
-    return sizes[int(np.searchsorted(ends, done)):]
+    return chunks[int(np.searchsorted(ends, done)):]
 
 
 def _drive(config: TrainConfig, out: Path, trainer: Trainer,
@@ -216,7 +267,15 @@ class FolderLog:
         diverged = divergence(chunk.summary)
         if diverged is None:
             return
-        raise DivergedError(f"non-finite {diverged}; stopped, {self.intact()}")
+        if self.saved_step is None:
+            kept = "no checkpoint was written yet"
+        else:
+            kept = (f"checkpoint {self.saved_step} is intact, but --resume would diverge "
+                    "at the same step (same config and seeds)")
+        rate = agent_config(self.config).learning_rate
+        raise DivergedError(f"non-finite {diverged}; stopped, {kept}: train again with a "
+                            f"lower learning rate, e.g. --set {self.config.agent}."
+                            f"learning_rate={rate / 10:g}")
 
     def write_record(self, chunk: ChunkResult) -> None:
         """Append the chunk's record; if the disk refuses it, stop (WriteError) at the
@@ -268,17 +327,19 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer,
     start = time.perf_counter()
     resume_step = None if restored is None else restored[1]
     if restored is None:
-        state = program.init(shard_runs(run_keys(config), runs), hp)
-        sizes, step, records, stale = trainer.chunk_sizes(), 0, [], 0
+        with stops_at_once():
+            state = program.init(shard_runs(run_keys(config), runs), hp)
+        chunks, step, records, stale = trainer.chunk_sizes(), 0, [], 0
     else:
         state, step = shard_runs(restored[0], runs), resume_step
-        sizes = _remaining_chunks(trainer, step)
+        chunks = _remaining_chunks(trainer, step)
         logged = io.read_metrics(out)
         records = [r for r in logged if r["step"] <= step]
         stale = len(logged) - len(records)
         console.print(f"resuming {out} at env step {step} of {config.steps}"
                       + (f" ({stale} later record(s) are recomputed)" if stale else ""))
-    program.compile_all(state, hp, sizes)
+    with stops_at_once():
+        program.compile_all(state, hp, chunks)
     compile_seconds = time.perf_counter() - start
     replay_mb = rb.nbytes(state.runs.replay) / 2**20
     console.print(
@@ -298,7 +359,7 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer,
                                 coverage="-")
             folder = FolderLog(config, out, records, stale, resume_step, board, bar, task,
                                stop)
-            state, _, step = drive(program, state, hp, sizes, step, folder.callbacks(), stop)
+            state, _, step = drive(program, state, hp, chunks, step, folder.callbacks(), stop)
         if folder.saved_step != step:  # stopped before the first chunk of a new run
             io.save_checkpoint(out, state, step)
     finally:
@@ -355,6 +416,9 @@ def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
                 f"[{env.goal_low.tolist()}, {env.goal_high.tolist()}] of {config.env}")
     if attempts is not None and attempts < 1:
         raise io.RunDirError(f"attempts must be >= 1, got {attempts}")
+    count = env.eval_attempts if attempts is None else attempts
+    sizes.check_evaluation(env, config.runs, count * len(
+        env.eval_goals() if goals is None else goals), record)
     state, step, skipped = restore(trainer, out)
     targets = eval_goal_set(env, goals, attempts)
     keys = jax.random.split(jax.random.key(seed), config.runs)
@@ -367,7 +431,6 @@ def evaluate_checkpoint(out: str | Path, goals: np.ndarray | None = None,
               trainer.frozen_exploration(state.runs.exploration, len(targets)))
     result = jax.device_get(jax.jit(jax.vmap(one))(policy, keys))
     success, paths = result if record else (result, None)
-    count = env.eval_attempts if attempts is None else attempts
     report = {"step": step, "goals": targets[::count], "attempts": count,
               "success": np.asarray(success).reshape(config.runs, -1, count),
               "skipped": [why for _, why in skipped]}

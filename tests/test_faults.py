@@ -1,6 +1,8 @@
-"""Fault injection on real processes and file systems: a torn metrics line, a full
-disk, a read-only file system, an immutable folder, a name too long, a kill -9 in
-the middle of a checkpoint, a corrupt newest checkpoint and two sweep workers
+"""Fault injection on real processes and file systems: a torn metrics line, a metrics
+log that ends before the newest checkpoint, a full disk, a read-only file system, an
+immutable folder, a name too long, a kill -9 in the middle of a checkpoint, a corrupt
+newest checkpoint, two processes on one run folder, a checkpoint rotated away under a
+reader, symbolic links and the working folder as `--out`, and two sweep workers
 creating one new storage at once. Each asserts the exit status, the one error line,
 and that no record, checkpoint or user file was lost.
 
@@ -8,8 +10,10 @@ Everything shares one finished tiny run (`finished`), copied per test; tests tha
 need root (tmpfs mounts, chattr) skip without it."""
 
 import contextlib
+import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -81,6 +85,18 @@ def resume(runner, out: Path):
                                "--no-tensorboard"])
 
 
+def pcljax(*args: str, **kwargs) -> subprocess.CompletedProcess:
+    """`python -m pcljax ARGS` in a process of its own."""
+    return subprocess.run([sys.executable, "-m", "pcljax", *args], capture_output=True,
+                          text=True, timeout=300, **kwargs)
+
+
+def cut_inside_last_record(out: Path, keep: int) -> None:
+    """Keep the first `keep` records of the log and part of the next one."""
+    lines = (out / io.METRICS_FILE).read_text().splitlines(keepends=True)
+    (out / io.METRICS_FILE).write_text("".join(lines[:keep]) + lines[keep][:25])
+
+
 @contextlib.contextmanager
 def tmpfs(folder: Path, size: str = "3m") -> Iterator[Path]:
     """A small tmpfs mounted at `folder` (skips the test where mounting is refused)."""
@@ -99,15 +115,15 @@ def tmpfs(folder: Path, size: str = "3m") -> Iterator[Path]:
 
 # ------------------------------------------------------------------ metrics log
 def test_a_torn_line_and_a_corrupt_newest_checkpoint(runner, finished, tmp_path):
-    """Killed while writing record 1200 and its checkpoint (the disk then damaged the
-    checkpoint): the resume cuts the partial line, skips the corrupt checkpoint but
-    keeps its files, says both, and ends with the records of the uninterrupted run
-    (before, it refused the folder; or, with checkpoint 800 the newest, appended onto
-    the partial line, leaving two records unreadable)."""
+    """A log that ends in a partial line, and a newest checkpoint the disk damaged:
+    the resume cuts the partial line, skips the corrupt checkpoint but keeps its files,
+    says both, and ends with the records of the uninterrupted run (before, it refused
+    the folder; or, with checkpoint 800 the newest, appended onto the partial line,
+    leaving two records unreadable)."""
     out = tmp_path / "run"
     shutil.copytree(finished, out)
     lines = (out / io.METRICS_FILE).read_text().splitlines(keepends=True)
-    (out / io.METRICS_FILE).write_text("".join(lines[:2]) + lines[2][:25])
+    (out / io.METRICS_FILE).write_text("".join(lines) + lines[2][:25])
     newest = out / io.CHECKPOINT_DIR / "1200"
     damaged = [f for f in newest.rglob("*") if f.is_file() and "ocdbt" in str(f)
                and f.stat().st_size > 64]
@@ -115,7 +131,7 @@ def test_a_torn_line_and_a_corrupt_newest_checkpoint(runner, finished, tmp_path)
         file.write_bytes(b"\0" * file.stat().st_size)
     result = resume(runner, out)
     assert result.exit_code == 0, result.output
-    assert f"{out / io.METRICS_FILE} line 3 was cut short" in result.stderr
+    assert f"{out / io.METRICS_FILE} line 4 was cut short" in result.stderr
     assert (f"skipped checkpoint 1200 in {out} is unreadable or corrupt" in result.stderr
             and "resuming from checkpoint 800" in result.stderr), result.stderr
     assert results(out) == results(finished)
@@ -153,6 +169,194 @@ def test_readers_report_a_torn_line_and_refuse_a_malformed_one(runner, finished,
     assert metrics.read_text() == lines[0] + lines[1][:30] + lines[2]  # left as it was
 
 
+def test_a_log_that_ends_before_the_newest_checkpoint(runner, finished, tmp_path):
+    """A power cut keeps checkpoint 1200 and loses the end of record 1200: the resume
+    starts from checkpoint 800, the newest at or before the last whole record, and
+    ends with the uninterrupted run's records (before, it called the run complete and
+    left record 1200 missing)."""
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    cut_inside_last_record(out, 2)
+    result = resume(runner, out)
+    assert result.exit_code == 0, result.output
+    assert (f"checkpoint 1200 is past the end of {io.METRICS_FILE} (step 800); kept as "
+            f"{out / io.CHECKPOINT_DIR / '1200.unlogged'}, resuming from checkpoint 800"
+            ) in result.stderr, result.stderr
+    assert results(out) == results(finished)
+    assert checkpoints(out) == ["1200", "1200.unlogged", "800"]
+
+
+def test_records_no_checkpoint_can_recompute_are_named(runner, finished, tmp_path):
+    """The log ends at 400 and the only checkpoint is 800: record 800 is lost for good,
+    which the resume says in one line (before, it left the gap silently)."""
+    out = unfinished(finished, tmp_path)
+    cut_inside_last_record(out, 1)
+    result = resume(runner, out)
+    assert result.exit_code == 0, result.output
+    assert (f"the records of env steps 800 are missing from {out / io.METRICS_FILE} and "
+            "cannot be recomputed (no checkpoint at or before step 400 is kept)"
+            ) in result.stderr, result.stderr
+    assert results(out) == [results(finished)[0], results(finished)[2]]
+
+
+def test_readers_refuse_steps_that_do_not_increase(runner, finished, tmp_path):
+    """Two processes appended to one log (`...,800,400,1200`): plot and resume refuse
+    it naming the line (before, plot drew it)."""
+    out = unfinished(finished, tmp_path)
+    metrics = out / io.METRICS_FILE
+    lines = metrics.read_text().splitlines(keepends=True)
+    metrics.write_text(lines[1] + lines[0] + lines[2])
+    for result in (runner.invoke(app, ["plot", str(out), "--out", str(tmp_path / "f")]),
+                   resume(runner, out)):
+        assert result.exit_code == 2, result.output
+        assert error_line(result.stderr) == (
+            f"pcljax: error: {metrics} line 2: step 400 after step 800 (the steps must "
+            "increase: did two processes write it?)")
+    assert not (tmp_path / "f").exists()
+
+
+# ------------------------------------------------------------------ run folders
+def test_two_processes_on_one_run_folder(runner, tiny_overrides, tmp_path):
+    """While a real `train` writes a folder, a second `train --out` (with or without
+    --overwrite) and a `--resume` are refused, naming its pid, and change nothing
+    (before, --overwrite deleted its checkpoints and metrics under it); once it is
+    killed, its lock is taken over."""
+    out = tmp_path / "run"
+    sets = [a for o in tiny_overrides for a in ("--set", o)]
+    first = subprocess.Popen(
+        [sys.executable, "-m", "pcljax", "train", "--out", str(out), "--steps", "400000",
+         "--no-progress", "--no-tensorboard", "--set", "checkpoint_every=400", *sets],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / io.CHECKPOINT_DIR / "400").is_dir():
+            assert first.poll() is None and time.monotonic() < deadline, first.stderr.read()
+            time.sleep(0.05)
+        lock = out / "pcljax.lock"
+        busy = (f"pcljax: error: run folder {out} is in use by process {first.pid} "
+                f"({lock}); wait for it to end or stop it")
+        for command in (["train", "--out", str(out), "--overwrite", "--steps", "400", *sets],
+                        ["train", "--out", str(out), "--steps", "400", *sets],
+                        ["train", "--resume", str(out)]):
+            result = runner.invoke(app, command)
+            assert result.exit_code == 2, (command, result.output)
+            assert error_line(result.stderr) == busy, command
+        assert first.poll() is None and io.read_metrics(out)[0]["step"] == 400
+        assert lock.read_text() == f"{first.pid}\n"
+    finally:
+        first.kill()
+        first.wait()
+    assert lock.read_text() == f"{first.pid}\n"  # left by the dead process
+    result = runner.invoke(app, ["train", "--out", str(out), "--overwrite", "--steps", "400",
+                                 "--no-progress", "--no-tensorboard", *sets])
+    assert result.exit_code == 0, result.output
+    assert [r["step"] for r in io.read_metrics(out)] == [400]
+    assert not lock.exists()
+
+
+def test_overwrite_of_the_working_folder(runner, finished, tiny_overrides, tmp_path,
+                                         monkeypatch):
+    """`cd RUN && pcljax train --out . --overwrite` replaces the run (before, it
+    deleted the run, then failed with `.: Invalid argument`)."""
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    monkeypatch.chdir(out)
+    sets = [a for o in tiny_overrides for a in ("--set", o)]
+    result = runner.invoke(app, ["train", "--out", ".", "--overwrite", "--steps", "400",
+                                 "--no-progress", "--no-tensorboard", *sets])
+    assert result.exit_code == 0, result.output
+    assert [r["step"] for r in io.read_metrics(out)] == [400]
+    assert checkpoints(out) == ["400"]
+
+
+def test_symbolic_links_as_the_run_folder(runner, finished, tiny_overrides, tmp_path):
+    """A dangling link is refused naming its target (before: `File exists`); a link to
+    a run folder is overwritten through (before: `Cannot call rmtree on a symbolic
+    link`, without a path)."""
+    sets = [a for o in tiny_overrides for a in ("--set", o)]
+    dangling = tmp_path / "dangling"
+    dangling.symlink_to(tmp_path / "gone")
+    result = runner.invoke(app, ["train", "--out", str(dangling), *sets])
+    assert result.exit_code == 2, result.output
+    assert error_line(result.stderr) == (f"pcljax: error: run folder {dangling} is a "
+                                         f"symbolic link to {tmp_path / 'gone'}, which "
+                                         "does not exist")
+    assert not (tmp_path / "gone").exists()
+    target, link = tmp_path / "target", tmp_path / "link"
+    shutil.copytree(finished, target)
+    link.symlink_to(target)
+    result = runner.invoke(app, ["train", "--out", str(link), "--overwrite", "--steps",
+                                 "400", "--no-progress", "--no-tensorboard", *sets])
+    assert result.exit_code == 0, result.output
+    assert link.is_symlink() and [r["step"] for r in io.read_metrics(target)] == [400]
+
+
+def test_interrupted_before_the_first_checkpoint(runner, tiny_overrides, tmp_path,
+                                                 monkeypatch):
+    """A second Ctrl-C before any checkpoint says there is none (before: "the newest
+    checkpoint stays valid")."""
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(host, "drive", interrupted)
+    out = tmp_path / "run"
+    sets = [a for o in tiny_overrides for a in ("--set", o)]
+    result = runner.invoke(app, ["train", "--out", str(out), "--no-progress",
+                                 "--no-tensorboard", *sets])
+    assert result.exit_code == 130, result.output
+    assert error_line(result.stderr) == (f"pcljax: error: interrupted before the first "
+                                         f"checkpoint: nothing to resume in {out}")
+
+
+def test_a_signal_during_the_first_compile_ends_it_at_once(tiny_overrides, tmp_path):
+    """SIGTERM while XLA compiles (before any chunk) ends the process at once (before,
+    it waited for the whole compile)."""
+    out = tmp_path / "run"
+    sets = [a for o in tiny_overrides for a in ("--set", o)]
+    # an empty compilation cache: the compile takes its full time
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache")}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "pcljax", "train", "--out", str(out), "--no-progress",
+         "--no-tensorboard", *sets], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        text=True, env=env)
+    deadline = time.monotonic() + 300
+    while not (out / io.METRICS_FILE).exists():
+        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+        time.sleep(0.01)
+    time.sleep(0.5)
+    process.send_signal(signal.SIGTERM)
+    sent = time.monotonic()
+    process.wait(timeout=300)
+    assert process.returncode == -signal.SIGTERM
+    assert time.monotonic() - sent < 3
+    assert not (out / io.CHECKPOINT_DIR).exists()
+
+
+def test_eval_while_training_rotates_its_checkpoints(runner, finished, tmp_path,
+                                                     monkeypatch):
+    """The checkpoints eval listed are rotated away by the training process before it
+    reads them (checkpoint 1600 written, 800 and 1200 removed): eval lists them again
+    and reports 1600, with no warning (before, it failed with "checkpoint 1200 is
+    unreadable or corrupt")."""
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    load = io.load_checkpoint
+
+    def rotated(path, template, step=None):
+        folder = path / io.CHECKPOINT_DIR
+        if (folder / "800").exists():
+            shutil.copytree(folder / "1200", folder / "1600")
+            shutil.rmtree(folder / "800")
+            shutil.rmtree(folder / "1200")
+        return load(path, template, step)
+
+    monkeypatch.setattr(io, "load_checkpoint", rotated)
+    result = runner.invoke(app, ["eval", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["step"] == 1600
+    assert result.stderr == ""
+
+
 # ------------------------------------------------------------------ checkpoints
 KILL_IN_CHECKPOINT = """
 import os, signal, sys
@@ -188,8 +392,9 @@ def test_kill_9_in_the_middle_of_a_checkpoint(runner, finished, tmp_path):
 
 
 # ---------------------------------------------------------------- file systems
-def test_a_full_disk_stops_with_one_line_and_the_checkpoint_intact(runner, finished,
-                                                                   tmp_path):
+def test_a_full_disk_stops_with_one_line_and_the_checkpoint_intact(finished, tmp_path):
+    """In a process of its own: one line, no `Event loop is closed` tracebacks after it
+    (the writes orbax left in flight) and no partial checkpoint folder."""
     with tmpfs(tmp_path / "disk") as disk:
         out = unfinished(finished, disk)
         before = results(out)
@@ -197,8 +402,8 @@ def test_a_full_disk_stops_with_one_line_and_the_checkpoint_intact(runner, finis
         filler = disk / "filler"
         stat = os.statvfs(disk)
         filler.write_bytes(b"\0" * (stat.f_bavail * stat.f_frsize - 64 * 1024))
-        result = resume(runner, out)
-        assert result.exit_code == 1, result.output
+        result = pcljax("train", "--resume", str(out), "--no-progress", "--no-tensorboard")
+        assert result.returncode == 1, result.stderr
         line = error_line(result.stderr)
         assert line.startswith(f"pcljax: error: cannot write checkpoint 1200 in "
                                f"{out / io.CHECKPOINT_DIR}: No space left on device; "

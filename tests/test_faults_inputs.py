@@ -1,6 +1,7 @@
 """Inputs a hostile user gives: config files that are not UTF-8, nest without end or
-repeat a key. Each is refused with one line and exit 2 before anything is written;
-and a run of one evaluation still draws its curve."""
+repeat a key, and sizes that cannot fit the devices' memory. Each is refused with one
+line and exit 2 before anything is written or allocated; and a run of one evaluation
+still draws its curve."""
 
 import numpy as np
 import pytest
@@ -43,6 +44,36 @@ def test_config_files_refused_in_one_line(runner, tmp_path, name, data, line):
     path.write_bytes(data)
     refused(runner.invoke(app, ["config", "show", "--config", str(path)]),
             line.format(path))
+
+
+def test_sizes_beyond_the_device_are_refused_before_the_folder(runner, tmp_path):
+    """A replay of terabytes is refused before the folder is written (before: the folder
+    written, then a 165-line out-of-memory traceback)."""
+    out = tmp_path / "run"
+    result = runner.invoke(app, ["train", "--out", str(out), "--seeds", "1000",
+                                 "--set", "replay.capacity=2000000000"])
+    assert result.exit_code == 2, result.output
+    (line,) = result.stderr.splitlines()
+    assert line.startswith("pcljax: error: training 1000 run(s) (replay 81956.4 GiB) plans ")
+    assert " GiB of device memory, more than the " in line
+    assert line.endswith(": lower replay.capacity, num_envs or the runs (--seeds, --vary)")
+    assert not out.exists()
+
+
+def test_an_evaluation_beyond_the_device_is_refused(runner, tiny_overrides, tmp_path):
+    """`eval --attempts 2000000000` is refused before its goals are laid out (before: an
+    out-of-memory traceback)."""
+    out = tmp_path / "run"
+    sets = [a for o in tiny_overrides for a in ("--set", o)]
+    trained = runner.invoke(app, ["train", "--out", str(out), "--steps", "400",
+                                  "--no-progress", "--no-tensorboard", *sets])
+    assert trained.exit_code == 0, trained.output
+    result = runner.invoke(app, ["eval", str(out), "--attempts", "2000000000"])
+    assert result.exit_code == 2, result.output
+    (line,) = result.stderr.splitlines()
+    assert line.startswith("pcljax: error: evaluating 20000000000 episode(s) of each of "
+                           "1 run(s) plans "), line
+    assert line.endswith(": lower --attempts or the --goals"), line
 
 
 def test_a_run_of_one_evaluation_draws_a_point(tmp_path, monkeypatch):

@@ -119,7 +119,10 @@ def test_divergence_stops_with_the_last_good_checkpoint(runner, sets, tmp_path):
     assert result.exit_code == 1, result.output
     message = result.stderr.strip().splitlines()[-1]
     assert "non-finite sac" in message and "at env step 5" in message, message
-    assert "checkpoint 400 is intact; continue with: pcljax train --resume" in message
+    # a resume would diverge again: the line says what to change instead
+    assert message.endswith("stopped, checkpoint 400 is intact, but --resume would diverge "
+                            "at the same step (same config and seeds): train again with "
+                            "a lower learning rate, e.g. --set sac.learning_rate=1e+29")
     assert io.latest_checkpoint(out) == 400
     assert [r["step"] for r in io.read_metrics(out)] == [400]
 
