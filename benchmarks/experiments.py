@@ -129,7 +129,7 @@ def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int
     """Train each (setting, experiment) into OUT/<setting>/<name>, skipping complete
     folders and resuming ones with a checkpoint."""
     from benchmarks.measure import machine
-    from pcljax import io, runner
+    from pcljax import checkpoints, io, runner
 
     for setting in settings:
         for name in names:
@@ -138,7 +138,7 @@ def run_experiments(out: Path, names: list[str], settings: list[str], seeds: int
             record_file = folder / RECORD
             previous = json.loads(record_file.read_text()) if record_file.exists() else {}
             t0 = time.perf_counter()
-            if folder.exists() and io.latest_checkpoint(folder) is not None:
+            if folder.exists() and checkpoints.latest_checkpoint(folder) is not None:
                 records = io.read_metrics(folder)
                 if runner.finished(io.open_run(folder, checkpoints=False), records):
                     print(f"{setting}/{name}: complete, skipped", flush=True)

@@ -9,20 +9,25 @@ with one line naming the path and the OS error.
 from __future__ import annotations
 
 import contextlib
-import functools
-import inspect
 import json
 import sys
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 from rich.console import Console
 
-if TYPE_CHECKING:
-    from pcljax.config import TrainConfig
+from pcljax.cli_options import (
+    fail,
+    option_flag,
+    parse_goals,
+    resolve_options,
+    split_cpu,
+    tensorboard_choice,
+    with_config_options,
+)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Goal-conditioned RL with probabilistic curriculum learning, in JAX.")
@@ -30,121 +35,9 @@ config_app = typer.Typer(no_args_is_help=True, help="Inspect configs.")
 app.add_typer(config_app, name="config")
 
 
-def fail(message: str, code: int = 2) -> None:
-    """Print a one-line error and exit (2: refused input)."""
-    typer.echo(f"pcljax: error: {message}", err=True)
-    raise typer.Exit(code)
-
-
 @app.callback()
 def _root() -> None:
     """Goal-conditioned RL with probabilistic curriculum learning, in JAX."""
-
-
-#: the options that describe a config, declared once: `train`, `sweep` and `config show`
-#: take them (`with_config_options`), each as a keyword of `resolve_options`
-CONFIG_OPTIONS = {
-    "env": Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")],
-    "curriculum": Annotated[str | None, typer.Option(help="uniform, pcl, mega or vds.")],
-    "agent": Annotated[str | None, typer.Option(
-        help="sac or td3 (its settings: the config section of that name).")],
-    "steps": Annotated[int | None, typer.Option(help="Env steps per run.")],
-    "seeds": Annotated[int | None, typer.Option(
-        help="Seeds seed..seed+K-1: for each combination of --vary (train), for each "
-             "trial (sweep).")],
-    "seed": Annotated[int | None, typer.Option(help="First seed.")],
-    "num_envs": Annotated[int | None, typer.Option(help="Parallel envs per run.")],
-    "config": Annotated[Path | None, typer.Option(
-        help="TOML or JSON config file, or the name of a packaged one (pcljax config list).")],
-    "strategy": Annotated[str | None, typer.Option(
-        help="PCL selection strategy: uniform, weighted or multiweighted.")],
-    "adaptive_quantiles": Annotated[bool | None, typer.Option(
-        "--adaptive-quantiles/--static-quantiles", help="PCL adaptive quantiles.")],
-    "overrides": Annotated[list[str] | None, typer.Option(
-        "--set", help="Override any config field: --set sac.learning_rate=1e-3 (repeatable).")],
-    "vary": Annotated[list[str] | None, typer.Option(
-        help="Vary a traced hyperparameter across runs, all in one compiled program: "
-             "--vary sac.learning_rate=1e-3,3e-4 (repeatable; runs = seeds x combinations).")],
-}
-
-
-def split_cpu(count: int | None, runs: int, config: TrainConfig) -> None:
-    """`execution.use_cpu_devices` before anything starts JAX; refuses a bad count (exit 2)."""
-    from pcljax.execution import use_cpu_devices
-
-    try:
-        use_cpu_devices(count, runs, config)
-    except ValueError as error:
-        fail(f"--cpu-devices: {error}")
-
-
-def option_flag(name: str) -> str:
-    """The command-line spelling of a config option ("overrides" -> "--set")."""
-    return "--set" if name == "overrides" else "--" + name.replace("_", "-")
-
-
-def with_config_options(vary: bool = True) -> Callable[[Callable], Callable]:
-    """Give a command the `CONFIG_OPTIONS` (less --vary unless `vary`); it receives their
-    values as one dict, `options`."""
-    names = [name for name in CONFIG_OPTIONS if vary or name != "vary"]
-
-    def decorate(command: Callable) -> Callable:
-        own = inspect.signature(command, eval_str=True)
-        params = [p for p in own.parameters.values() if p.name != "options"]
-        added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None,
-                                   annotation=CONFIG_OPTIONS[name]) for name in names]
-
-        @functools.wraps(command)
-        def with_options(**values):
-            return command(options={name: values.pop(name) for name in names}, **values)
-
-        # keyword-only, so the config options can come first in --help
-        params = [*added, *(p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in params)]
-        with_options.__signature__ = own.replace(parameters=params)
-        with_options.__annotations__ = {p.name: p.annotation for p in params}
-        return with_options
-
-    return decorate
-
-
-def resolve_options(options: dict):
-    """The config that `CONFIG_OPTIONS` values describe; refuses bad input (exit 2)."""
-    from pcljax.config import ConfigError
-    from pcljax.config_files import resolve
-
-    options = dict(options)
-    config, vary = options.pop("config"), options.pop("vary", None)
-    strategy, adaptive_quantiles = options.pop("strategy"), options.pop("adaptive_quantiles")
-    overrides = list(options.pop("overrides") or [])
-    varied = set()
-    for item in vary or []:
-        name, _, values = item.partition("=")
-        name = name.strip()
-        try:
-            numbers = [float(v) for v in values.split(",")]
-        except ValueError:
-            fail(f"--vary {item!r}: expected NAME=V1,V2,... with numbers")
-        if name in varied:
-            fail(f"--vary {name} is given twice: list all its values in one --vary")
-        varied.add(name)
-        overrides.append(f"vary.{name}={json.dumps(numbers)}")
-    if strategy is not None:
-        overrides.insert(0, f"pcl.strategy={strategy}")
-    if adaptive_quantiles is not None:
-        overrides.insert(0, f"pcl.adaptive_quantiles={str(adaptive_quantiles).lower()}")
-    try:
-        return resolve(config, overrides, **options)
-    except ConfigError as error:
-        fail(str(error))
-
-
-def tensorboard_choice(tensorboard: bool | None) -> bool | None:
-    """--tensorboard as given; refuses it when tensorboardX is missing."""
-    from pcljax.runner import tensorboard_available
-
-    if tensorboard and not tensorboard_available():
-        fail("--tensorboard needs tensorboardX: pip install 'pcljax[tensorboard]'")
-    return tensorboard
 
 
 @contextlib.contextmanager
@@ -162,14 +55,14 @@ def faults_reported() -> Iterator[None]:
 @contextlib.contextmanager
 def stops_reported(out: Path) -> Iterator[None]:
     """A diverged run exits 1, an interrupted one 130, each with its one line."""
-    from pcljax import io, runner
+    from pcljax import checkpoints, runner
 
     try:
         yield
     except runner.DivergedError as error:
         fail(str(error), code=1)
     except KeyboardInterrupt:
-        steps = io.checkpoint_steps(out)
+        steps = checkpoints.checkpoint_steps(out)
         fail(f"interrupted; checkpoint {steps[0]} in {out} stays valid" if steps else
              f"interrupted before the first checkpoint: nothing to resume in {out}",
              code=130)
@@ -316,20 +209,6 @@ def sweep(
         console.print(f"stopped; continue with the same command (--study {study} "
                       f"--storage {storage})")
         raise typer.Exit(130)
-
-
-def parse_goals(items: list[str]) -> list[list[float]]:
-    """--goals values ("x" or "x,y") as lists of floats, all of one dimension."""
-    try:
-        goals = [[float(x) for x in item.split(",")] for item in items]
-    except ValueError:
-        fail(f"--goals {items}: expected numbers, one goal per --goals (x or x,y)")
-    if len({len(goal) for goal in goals}) > 1:
-        fail(f"--goals {items}: every goal must have the same number of coordinates")
-    return goals
-
-
-@app.command(name="eval")
 @faults_reported()
 def evaluate(
     run: Annotated[Path, typer.Argument(help="Run folder with a checkpoint.")],

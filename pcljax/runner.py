@@ -34,7 +34,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from pcljax import io, sizes
+from pcljax import checkpoints, io, sizes
 from pcljax import replay as rb
 from pcljax.agent import agent_config
 from pcljax.config import TrainConfig
@@ -169,7 +169,7 @@ def resume(out: str | Path, console: Console | None = None, progress: bool = Tru
 def _resume(config: TrainConfig, out: Path, console: Console, progress: bool,
             tensorboard: bool | None) -> list[dict]:
     """`resume` of the folder this process holds."""
-    if io.latest_checkpoint(out) is None:
+    if checkpoints.latest_checkpoint(out) is None:
         raise io.RunDirError(f"{out} has no checkpoint to resume from (it stopped before "
                              "its first; start it again with --out and --overwrite)")
     trainer = make_train(config)
@@ -184,16 +184,16 @@ def _resume(config: TrainConfig, out: Path, console: Console, progress: bool,
     repaired = io.repair_metrics(out)
     if repaired:
         console.print(repaired, markup=False, soft_wrap=True)
-    for name in io.remove_partial_checkpoints(out):
+    for name in checkpoints.remove_partial_checkpoints(out):
         console.print(f"removed {out / io.CHECKPOINT_DIR / name}, a checkpoint whose write "
                       "was cut short", markup=False, soft_wrap=True)
     for skipped_step, why in skipped:
-        kept = io.set_aside(out, skipped_step)
+        kept = checkpoints.set_aside(out, skipped_step)
         console.print(f"skipped {why}; kept as {kept}, resuming from checkpoint {step}",
                       markup=False, soft_wrap=True)
-    for unlogged in io.checkpoint_steps(out):
+    for unlogged in checkpoints.checkpoint_steps(out):
         if unlogged > max(step, last):
-            kept = io.set_aside(out, unlogged, "unlogged")
+            kept = checkpoints.set_aside(out, unlogged, "unlogged")
             console.print(f"checkpoint {unlogged} is past the end of {io.METRICS_FILE} "
                           f"(step {last}); kept as {kept}, resuming from checkpoint {step}",
                           markup=False, soft_wrap=True)
@@ -210,11 +210,11 @@ def _resume(config: TrainConfig, out: Path, console: Console, progress: bool,
 def restore(trainer: Trainer, out: Path, at_most: int | None = None
             ) -> tuple[Any, int, list[tuple[int, str]]]:
     """(state, env step, skipped) of run folder `out`'s newest checkpoint that restores
-    (`io.load_newest_checkpoint`, at env step `at_most` or before where there is one),
+    (`checkpoints.load_newest_checkpoint`, at env step `at_most` or before where there is one),
     in the structure `trainer.init` gives its config (host arrays, not yet sharded)."""
     config = trainer.config
     template = jax.eval_shape(trainer.init, run_keys(config), stack_hyperparameters(config))
-    return io.load_newest_checkpoint(out, template, at_most)
+    return checkpoints.load_newest_checkpoint(out, template, at_most)
 
 
 def _remaining_chunks(trainer: Trainer, step: int) -> list[int]:
@@ -310,7 +310,7 @@ class FolderLog:
         if (chunk.step // every > (self.saved_step or 0) // every or self.stop.is_set()
                 or chunk.step >= self.config.steps):
             try:
-                io.save_checkpoint(self.out, chunk.state, chunk.step)
+                checkpoints.save_checkpoint(self.out, chunk.state, chunk.step)
             except OSError as error:
                 raise io.WriteError(f"{io.fault_message(error)}; {self.intact()}") from None
             self.saved_step = chunk.step
@@ -361,7 +361,7 @@ def _train_chunks(config: TrainConfig, out: Path, trainer: Trainer,
                                stop)
             state, _, step = drive(program, state, hp, chunks, step, folder.callbacks(), stop)
         if folder.saved_step != step:  # stopped before the first chunk of a new run
-            io.save_checkpoint(out, state, step)
+            checkpoints.save_checkpoint(out, state, step)
     finally:
         if board is not None:
             board.close()

@@ -208,10 +208,10 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
 
 
 def test_the_config_options_are_the_same_for_train_sweep_and_config_show(runner):
-    """Declared once (`cli.CONFIG_OPTIONS`): each command takes every one of them."""
+    """Declared once (`cli_options.CONFIG_OPTIONS`): each command takes every one of them."""
     import typer.main
 
-    from pcljax.cli import CONFIG_OPTIONS
+    from pcljax.cli_options import CONFIG_OPTIONS
 
     commands = typer.main.get_command(app).commands
     for command, skipped in ((commands["train"], set()), (commands["sweep"], {"vary"}),

@@ -24,6 +24,7 @@ import pytest
 from typer.testing import CliRunner
 
 from benchmarks.experiments import pool
+from pcljax import checkpoints as ckpt
 from pcljax import io, stats
 from pcljax import runner as host
 from pcljax.cli import app
@@ -340,7 +341,7 @@ def test_eval_while_training_rotates_its_checkpoints(runner, finished, tmp_path,
     unreadable or corrupt")."""
     out = tmp_path / "run"
     shutil.copytree(finished, out)
-    load = io.load_checkpoint
+    load = ckpt.load_checkpoint
 
     def rotated(path, template, step=None):
         folder = path / io.CHECKPOINT_DIR
@@ -350,7 +351,7 @@ def test_eval_while_training_rotates_its_checkpoints(runner, finished, tmp_path,
             shutil.rmtree(folder / "1200")
         return load(path, template, step)
 
-    monkeypatch.setattr(io, "load_checkpoint", rotated)
+    monkeypatch.setattr(ckpt, "load_checkpoint", rotated)
     result = runner.invoke(app, ["eval", str(out), "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["step"] == 1600

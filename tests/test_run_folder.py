@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from pcljax import io
+from pcljax import checkpoints, io
 from pcljax.cli import app
 from pcljax.config import ConfigError
 from pcljax.config_files import packaged_configs, resolve, to_dict, to_toml
@@ -78,7 +78,7 @@ def test_ctrl_c_then_resume_equals_an_uninterrupted_run(runner, sets, tmp_path):
     step = partial[-1]["step"]
     assert 400 <= step < 16000, "the run ended before the stop request landed"
     assert [r["step"] for r in partial] == list(range(400, step + 1, 400))
-    assert io.latest_checkpoint(stopped) == step  # the stop saved the chunk it ended
+    assert checkpoints.latest_checkpoint(stopped) == step  # the stop saved the chunk it ended
 
     resumed = runner.invoke(app, ["train", "--resume", str(stopped), "--no-progress"])
     assert resumed.exit_code == 0, resumed.output
@@ -123,7 +123,7 @@ def test_divergence_stops_with_the_last_good_checkpoint(runner, sets, tmp_path):
     assert message.endswith("stopped, checkpoint 400 is intact, but --resume would diverge "
                             "at the same step (same config and seeds): train again with "
                             "a lower learning rate, e.g. --set sac.learning_rate=1e+29")
-    assert io.latest_checkpoint(out) == 400
+    assert checkpoints.latest_checkpoint(out) == 400
     assert [r["step"] for r in io.read_metrics(out)] == [400]
 
 
@@ -164,7 +164,7 @@ def test_resume_of_pcl_equals_the_uninterrupted_run(runner, sets, tmp_path):
     full = results(out)
     assert np.isfinite(full[-1]["pcl/mdn_loss"]).all() and full[-1]["pcl/q_lower"] is not None
     shutil.rmtree(out / io.CHECKPOINT_DIR / "1200")  # as if killed before the last one
-    assert io.latest_checkpoint(out) == 800
+    assert checkpoints.latest_checkpoint(out) == 800
     resumed = runner.invoke(app, ["train", "--resume", str(out), "--no-progress"])
     assert resumed.exit_code == 0, resumed.output
     assert results(out) == full

@@ -254,12 +254,12 @@ def key_data(tree):
 
 
 def test_checkpoint_round_trip(trained, tmp_path):
-    from pcljax import io
+    from pcljax import checkpoints
 
     trainer, state, _ = trained
-    io.save_checkpoint(tmp_path, state, 800)
-    restored, step = io.load_checkpoint(tmp_path, jax.eval_shape(lambda: state))
-    assert step == 800 and io.latest_checkpoint(tmp_path) == 800
+    checkpoints.save_checkpoint(tmp_path, state, 800)
+    restored, step = checkpoints.load_checkpoint(tmp_path, jax.eval_shape(lambda: state))
+    assert step == 800 and checkpoints.latest_checkpoint(tmp_path) == 800
     chex.assert_trees_all_equal(key_data(restored), key_data(state))
 
 
