@@ -1,24 +1,22 @@
-"""Host-side run folders: resolved config, metrics log, orbax checkpoints.
+"""Host-side run folders: resolved config, metrics log (checkpoints: `checkpoints`).
 
 A run folder holds `config.json` (the resolved config), `runs.json` (seed and varied
 values of each run), `pcljax.json` (the version that wrote it), `metrics.jsonl` (one
 record per evaluation), `checkpoints/<env step>/` (orbax, the newest two kept) and
 figures. It is never silently overwritten: `prepare_run_dir` refuses an existing
 non-empty folder unless asked to replace it, and replaces only a pcljax run folder.
+One process at a time writes a folder (`owned`: `pcljax.lock` holds the owner's pid).
 
 Faults of the disk (full, read-only, permission, name too long) surface as `OSError`
-naming the path (`WriteError` where orbax reports them in its own words), with no
-partial checkpoint left behind and the previous one intact.
+naming the path (`WriteError` where orbax reports them in its own words).
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
-import logging
-import math
 import os
-import re
 import shutil
 import warnings
 from collections.abc import Iterator
@@ -26,7 +24,6 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
 from pcljax.config import TrainConfig
@@ -47,10 +44,8 @@ FOLDER_FORMAT = 7
 #: the learning rates inside the optimiser states, format 7 named metrics by update
 #: group and counted sac.gsde_redraw_every in env steps per run)
 METRICS_FORMATS = (4, 5, 6, FOLDER_FORMAT)
-#: checkpoints kept: the newest and the one before it
-CHECKPOINTS_KEPT = 2
-#: what orbax names a checkpoint folder while it is being written
-PARTIAL_CHECKPOINT = ".orbax-checkpoint-tmp"
+#: held (flock) by the process that writes the folder, with its pid inside
+LOCK_FILE = "pcljax.lock"
 
 
 def package_version() -> str:
@@ -94,11 +89,21 @@ def fault_message(error: OSError) -> str:
 def prepare_run_dir(path: str | Path, overwrite: bool = False) -> Path:
     """Check that `path` may receive a new run (call before writing anything):
     `overwrite` replaces only an empty folder or a pcljax run folder (one with
-    `pcljax.json`), never a folder of other files."""
+    `pcljax.json`), never a folder of other files, nor one another process writes."""
     path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise RunDirError(f"run folder {path} is a symbolic link to {os.readlink(path)}, "
+                          "which does not exist")
     if path.exists() and not path.is_dir():
         raise RunDirError(f"run folder {path} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()):
+    if (path / LOCK_FILE).exists():
+        os.close(_lock(path / LOCK_FILE))  # refuses a folder another process writes
+    return check_replaceable(path, overwrite)
+
+
+def check_replaceable(path: Path, overwrite: bool) -> Path:
+    """`prepare_run_dir`'s check of what the folder holds (by its owner, `owned`)."""
+    if path.is_dir() and any(p.name != LOCK_FILE for p in path.iterdir()):
         if not overwrite:
             raise RunDirError(f"run folder {path} is not empty (pass --overwrite to replace "
                               "it)")
@@ -108,12 +113,70 @@ def prepare_run_dir(path: str | Path, overwrite: bool = False) -> Path:
     return path
 
 
+@contextlib.contextmanager
+def owned(path: Path) -> Iterator[None]:
+    """Hold run folder `path` (created if missing) for this process meanwhile: an flock
+    on `path/pcljax.lock`, which holds this pid and is removed at the end. Raises
+    RunDirError naming the owner while another process holds it; a lock left by a
+    process that died is free, so it is taken over."""
+    path.mkdir(parents=True, exist_ok=True)
+    lock = path / LOCK_FILE
+    fd = _lock(lock)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            lock.unlink()
+        os.close(fd)
+
+
+def _lock(lock: Path) -> int:
+    """An open descriptor of `lock` holding its flock; RunDirError naming the pid the
+    file holds while another process holds the flock."""
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise RunDirError(f"run folder {lock.parent} is in use by process {owner} "
+                              f"({lock}); wait for it to end or stop it") from None
+        with contextlib.suppress(FileNotFoundError):
+            if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                return fd
+        os.close(fd)  # the owner removed the file as we opened it: take the new one
+
+
+def _empty(path: Path) -> None:
+    """Remove what `path` holds (not the folder itself: it may be the working folder,
+    or a symbolic link's target), but the lock of its owner."""
+    for entry in path.iterdir():
+        if entry.name == LOCK_FILE:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+
+
+def _sync_folder(path: Path) -> None:
+    """Flush `path`'s entries (new and renamed files) to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def create_run_dir(path: Path, config: TrainConfig, overwrite: bool = False,
                    runs: list[dict] | None = None) -> None:
     """Create the folder (emptying it if `overwrite`), write the resolved config, the
     table of runs and the version stamp."""
     if overwrite and path.is_dir():
-        shutil.rmtree(path)
+        _empty(path)
     path.mkdir(parents=True, exist_ok=True)
     # the stamp first: a folder left by a fault right after it is still ours to replace
     stamp = {"pcljax": package_version(), "format": FOLDER_FORMAT}
@@ -122,6 +185,7 @@ def create_run_dir(path: Path, config: TrainConfig, overwrite: bool = False,
     if runs is not None:
         write_atomic(path / RUNS_FILE, json.dumps(runs, indent=2) + "\n")
     (path / METRICS_FILE).touch()
+    _sync_folder(path)
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
@@ -134,6 +198,7 @@ def write_atomic(path: Path, data: str | bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        _sync_folder(path.parent)
     except OSError as error:
         with contextlib.suppress(OSError):
             tmp.unlink()
@@ -241,7 +306,8 @@ def _record(line: bytes) -> dict | None:
 def read_metrics(path: str | Path) -> list[dict]:
     """The metric records of a run folder. A last line cut short (no newline: a kill or
     a full disk during its write) is left out with a `TornMetricsWarning`; any other
-    line that is not a record raises RunDirError naming the file and the line."""
+    line that is not a record, or a record whose step does not follow the one before,
+    raises RunDirError naming the file and the line."""
     file = Path(path) / METRICS_FILE
     *lines, last = file.read_bytes().split(b"\n")
     records = []
@@ -250,15 +316,24 @@ def read_metrics(path: str | Path) -> list[dict]:
         if record is None:
             raise RunDirError(f"{file} line {number} is not a metrics record: "
                               f"{line[:60].decode(errors='replace')!r}")
-        records.append(record)
+        records.append(_in_order(record, records, file, number))
     if last:
         record = _record(last)
         if record is None:
             warnings.warn(f"{file} line {len(lines) + 1} is cut short (a kill or a full "
                           "disk during its write): left out", TornMetricsWarning, stacklevel=2)
         else:
-            records.append(record)
+            records.append(_in_order(record, records, file, len(lines) + 1))
     return records
+
+
+def _in_order(record: dict, before: list[dict], file: Path, number: int) -> dict:
+    """`record`, refused unless its step comes after the last of `before`."""
+    if before and not record["step"] > before[-1]["step"]:
+        raise RunDirError(f"{file} line {number}: step {record['step']} after step "
+                          f"{before[-1]['step']} (the steps must increase: did two "
+                          "processes write it?)")
+    return record
 
 
 def repair_metrics(path: Path) -> str | None:
@@ -291,162 +366,3 @@ def keep_metrics_until(path: Path, step: int) -> None:
     checkpoint of that step)."""
     kept = [r for r in read_metrics(path) if r["step"] <= step]
     write_atomic(path / METRICS_FILE, "".join(json.dumps(r) + "\n" for r in kept))
-
-
-# ------------------------------------------------------------------ checkpoints
-def _is_key(leaf: Any) -> bool:
-    """A typed PRNG key (array or abstract `ShapeDtypeStruct`)."""
-    dtype = getattr(leaf, "dtype", None)
-    return dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
-
-
-def _manager(path: Path):
-    import orbax.checkpoint as ocp
-
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=CHECKPOINTS_KEPT, enable_async_checkpointing=False, create=True)
-    return ocp.CheckpointManager((path / CHECKPOINT_DIR).absolute(), options=options)
-
-
-@contextlib.contextmanager
-def _orbax_quiet() -> Iterator[None]:
-    """Orbax logs each failure of its writer threads with a traceback before raising it;
-    the caller reports the failure once, so those logs are held back meanwhile."""
-    logger = logging.getLogger("absl")
-    level = logger.level
-    logger.setLevel(logging.CRITICAL)
-    try:
-        yield
-    finally:
-        logger.setLevel(level)
-
-
-def _os_reason(error: BaseException) -> str | None:
-    """The OS error behind a failed orbax write, in the system's words (None if the
-    failure was not the file system's): an OSError, or tensorstore's message with its
-    `os_error_code`."""
-    if isinstance(error, OSError) and error.strerror:
-        return error.strerror
-    code = re.search(r"os_error_code='?(\d+)", str(error))
-    return os.strerror(int(code.group(1))) if code else None
-
-
-def remove_partial_checkpoints(path: Path) -> list[str]:
-    """Remove the checkpoint folders orbax had not finished writing (a kill or a full
-    disk mid-write); return their names."""
-    folder = path / CHECKPOINT_DIR
-    partial = sorted(folder.glob(f"*{PARTIAL_CHECKPOINT}*")) if folder.is_dir() else []
-    for tmp in partial:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return [tmp.name for tmp in partial]
-
-
-def save_checkpoint(path: Path, state: Any, step: int) -> None:
-    """Write the full training state at env step `step` under `path/checkpoints/<step>`.
-
-    Stored as the flat list of leaves (typed PRNG keys as their raw data), so any
-    pytree — brax/MJX states included — restores into a template of its structure.
-    orbax writes into a temporary folder and renames it when complete, so a kill
-    mid-write leaves the previous checkpoint as the newest valid one; a write the file
-    system refuses (full, read-only, permission) removes that folder and raises
-    WriteError naming the folder and the OS error.
-    """
-    import orbax.checkpoint as ocp
-
-    leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(state)]
-    leaves = [np.asarray(x) for x in jax.device_get(leaves)]
-    # orbax stores no zero-size arrays (MJX data has some); their shapes are in the meta
-    tree = {str(i): x for i, x in enumerate(leaves) if x.size}
-    try:
-        with _orbax_quiet(), _manager(path) as manager:
-            manager.save(step, args=ocp.args.Composite(
-                state=ocp.args.StandardSave(tree),
-                meta=ocp.args.JsonSave({"step": step, "pcljax": package_version(),
-                                        "shapes": [list(x.shape) for x in leaves]})),
-                force=True)
-    except Exception as error:
-        reason = _os_reason(error)
-        remove_partial_checkpoints(path)
-        if reason is None:
-            raise
-        raise WriteError(f"cannot write checkpoint {step} in {path / CHECKPOINT_DIR}: "
-                         f"{reason}") from None
-
-
-def latest_checkpoint(path: Path) -> int | None:
-    """The env step of the newest complete checkpoint, or None."""
-    if not (path / CHECKPOINT_DIR).is_dir():
-        return None
-    with _manager(path) as manager:
-        return manager.latest_step()
-
-
-def load_checkpoint(path: Path, template: Any, step: int | None = None) -> tuple[Any, int]:
-    """(state, env step) of the newest (or the given) checkpoint, restored into the
-    structure of `template`; raises RunDirError when it is missing, unreadable or of
-    another configuration."""
-    import orbax.checkpoint as ocp
-
-    step = latest_checkpoint(path) if step is None else step
-    if step is None:
-        raise RunDirError(f"{path} has no checkpoint")
-    leaves, treedef = jax.tree.flatten(template)
-    raw = [jax.eval_shape(jax.random.key_data, t) if _is_key(t) else t for t in leaves]
-    target = {str(i): jax.ShapeDtypeStruct(np.shape(t), t.dtype) for i, t in enumerate(raw)
-              if math.prod(np.shape(t))}
-    mismatch = RunDirError(f"checkpoint {step} in {path} does not match this configuration")
-    try:
-        with _manager(path) as manager:
-            meta = manager.restore(step, args=ocp.args.Composite(
-                meta=ocp.args.JsonRestore())).meta
-            if meta.get("shapes") != [list(np.shape(t)) for t in raw]:
-                raise mismatch
-            restored = manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(target))).state
-    except RunDirError:
-        raise
-    except Exception as error:  # orbax/tensorstore raise many kinds on damaged files
-        raise RunDirError(f"checkpoint {step} in {path} is unreadable or corrupt "
-                          f"({type(error).__name__})") from None
-    arrays = [restored[str(i)] if str(i) in target else np.zeros(np.shape(t), t.dtype)
-              for i, t in enumerate(raw)]
-    if any(np.shape(a) != np.shape(t) for a, t in zip(arrays, raw, strict=True)):
-        raise mismatch
-    arrays = [jax.random.wrap_key_data(a) if _is_key(t) else a
-              for t, a in zip(leaves, arrays, strict=True)]
-    return jax.tree.unflatten(treedef, arrays), step
-
-
-def load_newest_checkpoint(path: Path, template: Any) -> tuple[Any, int, list[tuple[int, str]]]:
-    """(state, env step, skipped) of the newest checkpoint that restores, where
-    `skipped` lists (step, why) of the newer ones that did not; raises the newest
-    one's RunDirError when none restores."""
-    steps = []
-    if (path / CHECKPOINT_DIR).is_dir():
-        with _manager(path) as manager:
-            steps = sorted(manager.all_steps(), reverse=True)
-    if not steps:
-        raise RunDirError(f"{path} has no checkpoint")
-    skipped: list[tuple[int, str]] = []
-    for step in steps:
-        try:
-            state, step = load_checkpoint(path, template, step)
-        except RunDirError as error:
-            skipped.append((step, str(error)))
-            continue
-        return state, step, skipped
-    raise RunDirError(skipped[0][1] + (f" (and the {len(steps) - 1} older one(s) too)"
-                                        if len(steps) > 1 else ""))
-
-
-def set_aside(path: Path, step: int) -> Path:
-    """Rename checkpoint `step` out of orbax's sight (`<step>.corrupt`), so that a
-    resumed run can write that step again and the files are kept for a look."""
-    folder = path / CHECKPOINT_DIR
-    target = folder / f"{step}.corrupt"
-    count = 1
-    while target.exists():
-        count += 1
-        target = folder / f"{step}.corrupt-{count}"
-    os.rename(folder / str(step), target)
-    return target
