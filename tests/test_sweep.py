@@ -169,8 +169,9 @@ def test_a_batch_of_trials_is_laid_out_like_vary(base, tiny_overrides):
                      steps=STEPS, seeds=2)
     expected = stack_hyperparameters(varied)
     assert jax.tree.structure(hp) == jax.tree.structure(expected)
-    assert all((a == b).all() for a, b in zip(jax.tree.leaves(hp), jax.tree.leaves(expected),
-                                              strict=True))
+    # an unset floor (constant learning rate) is NaN in both
+    assert all(np.array_equal(a, b, equal_nan=True)
+               for a, b in zip(jax.tree.leaves(hp), jax.tree.leaves(expected), strict=True))
     assert (jax.random.key_data(keys) == jax.random.key_data(run_keys(varied))).all()
 
 
