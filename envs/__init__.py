@@ -13,6 +13,7 @@ from functools import partial
 from envs.base import GoalEnv, State
 from envs.dc_motor import DCMotor
 from envs.point_maze import PointMaze
+from envs.toy_maze import ToyMaze
 
 __all__ = ["GoalEnv", "State", "make", "register", "registered"]
 
@@ -54,3 +55,4 @@ register("point_maze/medium_diverse_g", partial(PointMaze, "medium_diverse_g"))
 register("point_maze/large_diverse_g", partial(PointMaze, "large_diverse_g"))
 register("point_maze/bidirectional", partial(PointMaze, "bidirectional"))
 register("point_maze/square21", partial(PointMaze, "square21"))
+register("toy_maze", ToyMaze)

@@ -2,8 +2,9 @@
 
 A `GoalEnv` is a brax `Env` (pure `reset`/`step` on an explicit `State`) plus what a
 goal curriculum needs: the goal space and its bounds, the map f(s) from observation to
-achieved goal, the success rule, the baseline uniform goal sampler and the fixed
-evaluation goal set. Subclasses only provide the physics (`_reset_physics`,
+achieved goal, the success rule, the baseline uniform goal sampler, the task's
+desired goals (by default the goal space itself) and the fixed evaluation goal set
+drawn from them. Subclasses only provide the physics (`_reset_physics`,
 `_physics_step`); the goal bookkeeping — reward, the "held for N steps" success rule,
 termination on success and truncation at the time limit — lives here once so every
 task follows the same rules.
@@ -111,7 +112,8 @@ class GoalEnv(Env, abc.ABC):
 
     @abc.abstractmethod
     def eval_goals(self) -> np.ndarray:
-        """The fixed evaluation goal set, shape [num_goals, goal_size]."""
+        """The fixed evaluation goal set, points of the desired-goal distribution, shape
+        [num_goals, goal_size]."""
 
     # ------------------------------------------------------------------ goal space
     @property
@@ -132,6 +134,19 @@ class GoalEnv(Env, abc.ABC):
         """A baseline goal for an episode whose first observation is `obs0` (a task whose
         goals must keep away from the start overrides this)."""
         return self.sample_goal(rng)
+
+    def sample_desired_goal(self, rng: jax.Array) -> jax.Array:
+        """A goal of the task's desired-goal distribution: the goals it asks for, which
+        `eval_goals` are drawn from and the `uniform` curriculum trains on, beside the
+        goal space a curriculum may choose behaviour goals from (MEGA's desired vs
+        behaviour goals). By default the goal space's own distribution (`sample_goal`):
+        every goal is a desired one."""
+        return self.sample_goal(rng)
+
+    def sample_desired_goal_for(self, rng: jax.Array, obs0: jax.Array) -> jax.Array:
+        """A desired goal for an episode whose first observation is `obs0` (a task whose
+        goals must keep away from the start overrides this, as `sample_goal_for`)."""
+        return self.sample_desired_goal(rng)
 
     def suggested_target_entropy(self) -> float:
         """Policy entropy an entropy-regularised agent (SAC) should aim for: the usual
@@ -175,9 +190,9 @@ class GoalEnv(Env, abc.ABC):
 
     # -------------------------------------------------------------------- brax API
     def reset(self, rng: jax.Array) -> State:
-        """Initial state with a goal from the baseline sampler."""
+        """Initial state with a desired goal."""
         rng_physics, rng_goal = jax.random.split(rng)
-        return self._initial_state(rng_physics, self.sample_goal(rng_goal))
+        return self._initial_state(rng_physics, self.sample_desired_goal(rng_goal))
 
     def reset_with_goal(self, rng: jax.Array, goal: jax.Array) -> State:
         """Initial state pursuing the given goal."""

@@ -1,0 +1,192 @@
+"""The toy maze against mrl's own code (tests/data/toy_maze_reference.npz, recorded by
+tests/data/make_toy_maze_reference.py), and its task: starts, desired goals, episodes."""
+
+import re
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.toy_maze import LAYOUTS, REPULSION, ToyMaze, ToyMazeState, move, parse_layout
+
+REFERENCE = np.load(Path(__file__).parent / "data" / "toy_maze_reference.npz")
+
+
+def steps_of(name: str) -> tuple[np.ndarray, ...]:
+    """mrl's recorded steps of a layout, flat: position, action, repulsions [3] (0 where
+    none was drawn) and the next position."""
+    positions = REFERENCE[f"{name}/positions"]
+    repulsions = REFERENCE[f"{name}/repulsions"].reshape(-1, 3)
+    return (positions[:, :-1].reshape(-1, 2), REFERENCE[f"{name}/actions"].reshape(-1, 2),
+            np.nan_to_num(repulsions), positions[:, 1:].reshape(-1, 2),
+            np.isfinite(repulsions[:, 0]))
+
+
+def test_the_recording_holds_enough_steps_and_wall_contacts():
+    *_, contact = steps_of("square_large")
+    assert contact.size >= 1000 and contact.sum() >= 500
+    assert np.all(np.abs(REFERENCE["square_large/actions"]) <= 0.95)
+
+
+@pytest.mark.parametrize("name", list(LAYOUTS))
+def test_the_layouts_have_mrls_walls(name):
+    ends = ToyMaze(name).wall_segments()
+    ours = np.concatenate([np.sort(ends[:, :, 0], axis=1), np.sort(ends[:, :, 1], axis=1)], 1)
+    assert np.array_equal(ours[np.lexsort(ours.T[::-1])], REFERENCE[f"{name}/walls"])
+
+
+@pytest.mark.parametrize("name", list(LAYOUTS))
+def test_moves_are_mrls_given_its_repulsions_in_float64(name):
+    """Every recorded step, from mrl's position with its action and the repulsions it
+    drew, lands where mrl's did (float64, mrl's precision)."""
+    xy, action, repulsion, following, _ = steps_of(name)
+    with jax.enable_x64(True):
+        walls = tuple(jnp.asarray(w) for w in ToyMaze(name)._walls)
+        moved = jax.jit(jax.vmap(lambda *a: move(walls, *a)))(xy, action, repulsion)
+    np.testing.assert_allclose(np.asarray(moved), following, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", list(LAYOUTS))
+def test_env_steps_match_mrl_within_the_repulsion(name):
+    """`ToyMaze.step` in float32 with its own repulsions, from each recorded position
+    with mrl's action (scaled to [-1, 1]): the same position where mrl met no wall, and
+    within the repulsion's bound 0.01 on each axis where it did."""
+    env = ToyMaze(name)
+    xy, action, _, following, contact = steps_of(name)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), len(xy)))
+    state = state.replace(pipeline_state=ToyMazeState(jnp.asarray(xy, jnp.float32),
+                                                      state.pipeline_state.key))
+    moved = np.asarray(jax.jit(jax.vmap(env.step))(state, jnp.asarray(action / 0.95)).obs)
+    error = np.abs(moved - following).max(axis=1)
+    assert error[~contact].max() < 1e-5
+    assert error[contact].max() <= REPULSION + 1e-5
+
+
+def test_starts_and_desired_goals_cover_what_mrls_do():
+    """Our starts and desired goals span the region mrl's 1000 draws span (each axis'
+    extremes within 0.02), and stay in it."""
+    env = ToyMaze()
+    keys = jax.random.split(jax.random.key(1), 1000)
+    starts = np.asarray(jax.jit(jax.vmap(env.reset))(keys).obs)
+    desired = np.asarray(jax.jit(jax.vmap(env.sample_desired_goal))(keys))
+    for ours, theirs in ((starts, REFERENCE["square_large/starts"]),
+                         (desired, REFERENCE["square_large/desired"])):
+        np.testing.assert_allclose(ours.min(0), theirs.min(0), atol=0.02)
+        np.testing.assert_allclose(ours.max(0), theirs.max(0), atol=0.02)
+
+
+def crossed_walls(env: ToyMaze, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Steps [N] whose cell change no open edge (or pair of edges, diagonally) allows."""
+    vertical, horizontal = env.cells.vertical, env.cells.horizontal
+    (x0, y0), (x1, y1) = np.round(before).astype(int).T, np.round(after).astype(int).T
+
+    def open_x(x_from, x_to, y):  # the edge between columns x_from and x_to of row y
+        return (x_from == x_to) | ~vertical[np.maximum(x_from, x_to), y]
+
+    def open_y(x, y_from, y_to):
+        return (y_from == y_to) | ~horizontal[x, np.maximum(y_from, y_to)]
+
+    far = (np.abs(x1 - x0) > 1) | (np.abs(y1 - y0) > 1)
+    x1c, y1c = np.clip(x1, 0, vertical.shape[0] - 2), np.clip(y1, 0, vertical.shape[1] - 1)
+    via_x = open_x(x0, x1c, y0) & open_y(x1c, y0, y1c)
+    via_y = open_y(x0, y0, y1c) & open_x(x0, x1c, y1c)
+    return far | ~(via_x | via_y)
+
+
+def corner_distance(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Distance [N] of each step's segment from the nearest corner of its start cell."""
+    corners = np.round(before)[:, None, :] + np.array([[-0.5, -0.5], [-0.5, 0.5],
+                                                       [0.5, -0.5], [0.5, 0.5]])
+    d = (after - before)[:, None, :]
+    t = np.clip(np.sum((corners - before[:, None]) * d, -1) / np.sum(d * d, -1), 0, 1)
+    return np.linalg.norm(before[:, None] + t[..., None] * d - corners, axis=-1).min(1)
+
+
+def test_no_full_force_step_crosses_a_wall():
+    """256 envs x 400 steps of actions at the corners of [-1, 1]^2 and uniform ones, in
+    float32: no step passes a wall (a point rounded onto a wall line would), except, as
+    mrl's own rule lets it, diagonally within 0.001 of a cell's corner (mrl finds the
+    cell before a crossing at 0.999 of the way to it, so of two crossings that close
+    it may look up the second in the cell beyond the first)."""
+    env = ToyMaze()
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(2), 256))
+
+    def body(state, key):
+        sign_key, uniform_key, pick_key = jax.random.split(key, 3)
+        corner = jnp.sign(jax.random.normal(sign_key, (256, 2)))
+        uniform = jax.random.uniform(uniform_key, (256, 2), minval=-1, maxval=1)
+        action = jnp.where(jax.random.bernoulli(pick_key, 0.5, (256, 1)), corner, uniform)
+        following = jax.vmap(env.step)(state, action)
+        # keep going past the time limit: a run of the physics, not of episodes
+        return following.replace(info={**following.info, "steps": state.info["steps"]}), (
+            state.obs, following.obs)
+
+    _, (before, after) = jax.jit(lambda s: jax.lax.scan(
+        body, s, jax.random.split(jax.random.key(3), 400)))(state)
+    before, after = np.asarray(before).reshape(-1, 2), np.asarray(after).reshape(-1, 2)
+    assert np.all((after > -0.5) & (after < 9.5))
+    crossed = crossed_walls(env, before, after)
+    assert np.all(corner_distance(before[crossed], after[crossed]) < 1e-3)
+
+
+def test_an_episode_is_mrls_task():
+    """Start in the origin cell, a desired goal in cell (9, 9); success below 0.15 ends
+    the episode; otherwise it is truncated after 50 steps."""
+    env = envs.make("toy_maze")
+    assert (env.episode_length, env.success_tolerance, env.observation_size) == (50, 0.15, 2)
+    state = jax.jit(env.reset)(jax.random.key(4))
+    assert np.all(np.abs(np.asarray(state.obs)) <= 0.45)
+    assert np.all(np.abs(np.asarray(state.info["goal"]) - 9) <= 0.5 - 0.175)
+    step = jax.jit(env.step)
+    reached = step(env.set_goal(state, state.obs + jnp.asarray([0.1, 0.0])), jnp.zeros(2))
+    assert float(reached.info["success"]) == 1.0 and float(reached.done) == 1.0
+    for _ in range(50):
+        state = step(state, jnp.zeros(2))
+    assert float(state.info["truncation"]) == 1.0 and float(state.info["success"]) == 0.0
+
+
+def test_goal_space_desired_goals_and_evaluation_goals():
+    """The goal space is the whole grid; desired goals and the 9 evaluation goals of
+    `square_large` lie in its far cell, clear of its walls."""
+    env = ToyMaze()
+    np.testing.assert_array_equal(env.goal_low, [-0.5, -0.5])
+    np.testing.assert_array_equal(env.goal_high, [9.5, 9.5])
+    keys = jax.random.split(jax.random.key(5), 2000)
+    goals = np.asarray(jax.jit(jax.vmap(env.sample_goal))(keys))
+    assert goals.min() < 0 and goals.max() > 9 and np.all((goals >= -0.5) & (goals <= 9.5))
+    assert env.eval_goals().shape == (9, 2)
+    assert np.all(np.abs(env.eval_goals() - 9) <= 0.25)
+
+
+def test_umaze_samples_only_its_cells():
+    """`umaze_2`'s goal space leaves out the two cells that are not part of it."""
+    env = ToyMaze("umaze_2", desired_cells=[[2, 1]])
+    goals = np.asarray(jax.jit(jax.vmap(env.sample_goal))(jax.random.split(jax.random.key(6), 500)))
+    cells = {tuple(c) for c in np.round(goals).astype(int).tolist()}
+    assert (0, 1) not in cells and (1, 1) not in cells and len(cells) == 7
+    assert np.all(np.round(env.eval_goals()) == [2, 1])
+
+
+@pytest.mark.parametrize("options, match", [
+    (dict(layout="spiral"), "unknown toy maze layout 'spiral'"),
+    (dict(desired_cells=[[10, 9]]), "desired cell (10, 9) is not a free cell"),
+    (dict(layout="umaze_2", desired_cells=[[0, 1]]), "desired cell (0, 1) is not a free cell"),
+    (dict(desired_cells=[]), "non-empty list of (x, y) cells"),
+    (dict(goal_clearance=0.5), "goal_clearance must be in [0, 0.5)"),
+    (dict(action_scale=1.5), "action_scale must be in (0, 1)"),
+    (dict(layout=["+-+-+", "|S G|", "+-+ +"]), "wall off its free cells"),
+    (dict(layout=["+-+", "| |", "+-+"]), "a start cell 'S' and a desired cell 'G'"),
+])
+def test_refusals(options, match):
+    with pytest.raises(ValueError, match=re.escape(match)):
+        envs.make("toy_maze", **options)
+
+
+def test_a_drawn_layout_is_parsed_with_y_up():
+    walls = parse_layout(["+-+-+", "|G  |", "+ +-+", "|S| |", "+-+-+"])
+    assert walls.starts.tolist() == [[0, 0]] and walls.desired.tolist() == [[0, 1]]
+    assert walls.vertical[1].tolist() == [True, False]  # the line x = 1/2: wall in row 0
+    assert walls.horizontal[:, 1].tolist() == [False, True]  # y = 1/2: open above (0, 0)
