@@ -162,6 +162,10 @@ class PointMaze(GoalEnv):
     `episode_length` defaults to `DEFAULT_EPISODE_LENGTH[maze]` (600 for a custom layout).
     `pipeline_state` is the `mjx.Data` of the episode. The goal space bounds
     (`goal_low`, `goal_high`) are the bounding box of the free cells.
+    `start_cells` (row, col pairs; default: the layout's reset cells) are where episodes
+    start; `desired_cells` (default: the layout's goal cells) hold the task's desired
+    goals and evaluation goals, apart from the goal cells a curriculum proposes from
+    (MEGA's setting: one start corner, one far goal cell, every free cell a goal cell).
     """
 
     def __init__(
@@ -180,6 +184,8 @@ class PointMaze(GoalEnv):
         time_feature: str = "fraction",
         goal_noise: float = 0.0,
         goal_clearance: str = "start_cell",
+        start_cells: list[list[int]] | None = None,
+        desired_cells: list[list[int]] | None = None,
     ):
         if time_feature not in ("fraction", "remaining"):
             raise ValueError(f"time_feature must be fraction or remaining, got {time_feature!r}")
@@ -222,6 +228,19 @@ class PointMaze(GoalEnv):
         if episode_length is None:
             episode_length = default_length
         cells = parse_layout(layout)
+        free_set = {tuple(c) for c in cells.free.tolist()}
+        chosen = {}
+        for name, given in dict(start_cells=start_cells, desired_cells=desired_cells).items():
+            if given is None:
+                continue
+            chosen[name] = np.asarray(given, np.int32).reshape(-1, 2)
+            if not len(chosen[name]) or np.asarray(given).size != chosen[name].size:
+                raise ValueError(f"{name} must be a non-empty list of (row, col) cells")
+            outside = [tuple(c) for c in chosen[name].tolist() if tuple(c) not in free_set]
+            if outside:
+                raise ValueError(f"{name}: cell {outside[0]} is not a free cell of maze "
+                                 f"{self.maze_name}")
+        cells = cells._replace(resets=chosen.get("start_cells", cells.resets))
         self.layout: Layout = layout
         self.cells: Cells = cells
         self.rows, self.cols = len(layout), len(layout[0])
@@ -242,6 +261,8 @@ class PointMaze(GoalEnv):
         free[tuple(cells.free.T)] = True
         self._free = jnp.asarray(free)
         self.goal_centres = self.cell_to_xy(cells.goals).astype(np.float32)
+        self.desired_centres = self.cell_to_xy(
+            chosen.get("desired_cells", cells.goals)).astype(np.float32)
         self.reset_centres = self.cell_to_xy(cells.resets).astype(np.float32)
         goal_set = {tuple(c) for c in cells.goals.tolist()}
         start_only = [tuple(c) for c in cells.resets.tolist() if tuple(c) not in goal_set]
@@ -280,8 +301,8 @@ class PointMaze(GoalEnv):
         return obs[..., :2]
 
     def eval_goals(self) -> np.ndarray:
-        """The goal cells' centres, no noise, shape [num_goal_cells, 2]."""
-        return self.goal_centres.copy()
+        """The desired cells' centres, no noise, shape [num_desired_cells, 2]."""
+        return self.desired_centres.copy()
 
     def goal_reached(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
         """Euclidean distance <= tolerance (gymnasium-robotics' rule)."""
@@ -346,11 +367,20 @@ class PointMaze(GoalEnv):
         is kept (if none is, which has probability below 1e-12 for the registered mazes
         without noise, the first).
         """
+        return self._sample_in_cells(rng, self.goal_centres, start)
+
+    def sample_desired_goal(self, rng: jax.Array, start: jax.Array | None = None) -> jax.Array:
+        """A desired goal: as `sample_goal`, in the desired cells."""
+        return self._sample_in_cells(rng, self.desired_centres, start)
+
+    def _sample_in_cells(self, rng: jax.Array, centres: np.ndarray,
+                         start: jax.Array | None) -> jax.Array:
+        """`sample_goal`'s draw in the cells of `centres` [n, 2]."""
         s = self.maze_size_scaling
         rng_cell, rng_offset, rng_noise = jax.random.split(rng, 3)
-        cells = jax.random.randint(rng_cell, (SAMPLE_TRIES,), 0, len(self.goal_centres))
+        cells = jax.random.randint(rng_cell, (SAMPLE_TRIES,), 0, len(centres))
         offsets = jax.random.uniform(rng_offset, (SAMPLE_TRIES, 2), jnp.float32, -0.5 * s, 0.5 * s)
-        goals = jnp.asarray(self.goal_centres)[cells] + offsets
+        goals = jnp.asarray(centres)[cells] + offsets
         if start is None:
             avoid = jnp.asarray(self.start_only_centres, jnp.float32)
         elif self.goal_clearance == "start":
@@ -364,9 +394,16 @@ class PointMaze(GoalEnv):
     def sample_goal_for(self, rng: jax.Array, obs0: jax.Array) -> jax.Array:
         """A baseline goal for an episode starting at `obs0`: kept clear of its start
         position under `goal_clearance="start"` (the authors'), else as `sample_goal`."""
-        if self.goal_clearance == "start":
-            return self.sample_goal(rng, start=self.achieved_goal(obs0))
-        return self.sample_goal(rng)
+        return self.sample_goal(rng, start=self._clear_of(obs0))
+
+    def sample_desired_goal_for(self, rng: jax.Array, obs0: jax.Array) -> jax.Array:
+        """A desired goal for an episode starting at `obs0`, as `sample_goal_for`."""
+        return self.sample_desired_goal(rng, start=self._clear_of(obs0))
+
+    def _clear_of(self, obs0: jax.Array) -> jax.Array | None:
+        """The start a goal must keep clear of: `obs0`'s position under
+        `goal_clearance="start"`, else none given (`sample_goal`'s rule)."""
+        return self.achieved_goal(obs0) if self.goal_clearance == "start" else None
 
     # -------------------------------------------------------------------- physics
     def _observe(self, data: mjx.Data, steps: jax.Array) -> jax.Array:
@@ -390,10 +427,10 @@ class PointMaze(GoalEnv):
         return data, self._observe(data, steps)
 
     def reset(self, rng: jax.Array) -> State:
-        """Initial state with a baseline goal kept away from this episode's start cell."""
+        """Initial state with a desired goal kept away from this episode's start cell."""
         rng_start, rng_goal = jax.random.split(rng)
         start = self.sample_start(rng_start)
-        goal = self.sample_goal(rng_goal, start=start)
+        goal = self.sample_desired_goal(rng_goal, start=start)
         return self._episode_start(*self._start_state(start), goal)
 
     def reset_with_goal(self, rng: jax.Array, goal: jax.Array) -> State:

@@ -45,7 +45,7 @@ def _root() -> None:
 #: take them (`with_config_options`), each as a keyword of `resolve_options`
 CONFIG_OPTIONS = {
     "env": Annotated[str | None, typer.Option(help="Environment name (default dc_motor).")],
-    "curriculum": Annotated[str | None, typer.Option(help="uniform, pcl, mega or vds.")],
+    "curriculum": Annotated[str | None, typer.Option(help="uniform, box, pcl, mega or vds.")],
     "agent": Annotated[str | None, typer.Option(
         help="sac or td3 (its settings: the config section of that name).")],
     "steps": Annotated[int | None, typer.Option(help="Env steps per run.")],

@@ -1,4 +1,5 @@
-"""The curriculum interface and the baseline uniform curriculum.
+"""The curriculum interface and the baselines: uniform (the env's desired goals) and
+box (uniform over the goal space's bounding box).
 
 A curriculum picks the goal of every episode. At a step where episodes ended, the
 trainer calls, per env in order, `update(state, success, hp)` with the outcome of each
@@ -119,10 +120,22 @@ class Curriculum:
 
 @register("uniform")
 class UniformCurriculum(Curriculum):
-    """The paper's baseline: every goal from the env's uniform goal distribution."""
+    """The paper's baseline: every goal from the env's desired goals (its goal space's
+    uniform distribution unless the task names desired goals apart from it: then
+    MEGA's HER baseline, training on the desired goals)."""
 
     def prepare(self, state, key, s0, agent, hp):
-        return self.env.sample_goal_for(key, s0)
+        return self.env.sample_desired_goal_for(key, s0)
 
     def choose(self, state, prepared, key, hp):
         return state, prepared, {}
+
+
+@register("box")
+class BoxCurriculum(UniformCurriculum):
+    """Goals uniform over the bounding box of the env's goal space, walls and goals no
+    episode can reach included (GoalGAN's setting)."""
+
+    def prepare(self, state, key, s0, agent, hp):
+        return jax.random.uniform(key, (self.env.goal_size,), minval=self.env.goal_low,
+                                  maxval=self.env.goal_high)

@@ -26,26 +26,26 @@ each proposal once the window is full: at or above `success_high` it moves down 
 floor -(1 - r^(0.8 T)) / (1 - r) (r = min(gamma, 0.99), T the episode length); at or
 below `success_low` it moves up, not above `initial_cutoff`; each move empties the
 window. The cutoff starts at the larger of `initial_cutoff` and the floor. Before the
-first refit, goals come from the env's goal distribution and the cutoff stays put.
+first refit, goals are the env's desired goals and the cutoff stays put.
 
 The P-point pool replaces mrl's draw from the whole replay at each proposal (a proposal
 sees no replay here): a uniform draw from a uniform sample of the replay, redrawn at
 every refit.
 
-OMEGA (`mega.omega`; mrl's --transition_to_dg) moves from MEGA's goals to the env's as
-the achieved goals come to cover them: the episode keeps the env's goal with
+OMEGA (`mega.omega`; mrl's --transition_to_dg) moves from MEGA's goals to the env's
+desired goals as the achieved goals come to cover them: the episode keeps the env's goal with
 probability alpha, unless its value is below the cutoff, else takes MEGA's. Every
 `omega_every` env steps (`omega`, a scheduled call of its own; by default 100 refits,
 mrl's every 100 optimisation steps while `refit_every` is unset, and like every
 scheduled call from the agent's first update on), D goals d_i are drawn from the env's
-goal distribution and
+desired goals and
 standardised as the achieved goals are; with a Gaussian KDE of the d_i themselves
 (log p_dg) and the achieved goals' KDE (log p_ag), both of bandwidth h,
 alpha = 1 / max(beta + mean_i [log p_dg(d_i) - log p_ag(d_i)], 1): with the mean an
 estimate of KL(env goals || achieved goals), 1 / (1 + KL) at beta = 1; mrl's beta of -3
 gives alpha = 1 (only the env's goals) once the estimate is below 4. mrl draws the
-d_i from the replay's record of the env's goals, which the env's distribution samples
-afresh here (`GoalEnv.sample_goal`, without the clearance from one episode's start);
+d_i from the replay's record of the env's goals, which the env's desired goals sample
+afresh here (`GoalEnv.sample_desired_goal`, without the clearance from one episode's start);
 alpha is 0 (MEGA's goals) until the first estimate after the first refit.
 """
 
@@ -197,14 +197,14 @@ class MEGACurriculum(Curriculum):
 
     def prepare(self, state, key, s0, agent, hp):
         """Candidates from the pool, their KDE log-densities and values (mrl's units),
-        and the env's goal (before the first refit, and OMEGA's) with its value."""
+        and the env's desired goal (before the first refit, and OMEGA's) with its value."""
         pick_key, env_key = jax.random.split(key)
         M = self.config.num_candidates
         goals = state.points[jax.random.randint(pick_key, (M,), 0, state.points.shape[0])]
         log_density = kde_log_density((goals - state.mean) / state.std,
                                       (state.points - state.mean) / state.std,
                                       hp["mega"]["bandwidth"])
-        env_goal = self.env.sample_goal_for(env_key, s0)
+        env_goal = self.env.sample_desired_goal_for(env_key, s0)
         omega = self.omega_every is not None
         scored = jnp.concatenate([goals, env_goal[None]]) if omega else goals
         obs = jnp.broadcast_to(s0, (scored.shape[0],) + s0.shape)
@@ -264,7 +264,8 @@ class MEGACurriculum(Curriculum):
     def omega(self, state, key, replay, agent, hp):
         """OMEGA's alpha re-estimated from `omega_samples` fresh env goals (after the
         first refit, which its period, a multiple of the refit's, never runs before)."""
-        goals = jax.vmap(self.env.sample_goal)(jax.random.split(key, self.config.omega_samples))
+        goals = jax.vmap(self.env.sample_desired_goal)(
+            jax.random.split(key, self.config.omega_samples))
         alpha, divergence = mixing_weight((goals - state.mean) / state.std,
                                           (state.points - state.mean) / state.std,
                                           hp["mega"]["bandwidth"], hp["mega"]["omega_beta"])
