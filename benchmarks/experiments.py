@@ -25,6 +25,9 @@ Settings:
             trained as the authors' public code trains them (their motor / maze wrapper,
             SB3 SAC with gSDE, no HER, their evaluator; README "The authors' setting")
 
+MEGA's point maze (`toy_maze-*`, not in the paper) has no authors' setting; "paper" runs
+its packaged configs as they are.
+
 `report` pools OUT/<setting>/<name> with OUT/<setting>-<anything>/<name>: further seeds
 of an experiment trained later (`run --first-seed`) count as its own.
 
@@ -67,7 +70,17 @@ EXPERIMENTS = {
     "dc_motor-vds": "DC motor",
     "square21-mega": "21x21 maze",
     "square21-vds": "21x21 maze",
+    # MEGA's point maze, where the desired goals are far from the start (not in the
+    # paper; no authors' setting: run it under "paper", the packaged config as it is)
+    "toy_maze-uniform": "Toy maze",
+    "toy_maze-box": "Toy maze",
+    "toy_maze-pcl": "Toy maze",
+    "toy_maze-mega": "Toy maze",
+    "toy_maze-omega": "Toy maze",
+    "toy_maze-vds": "Toy maze",
 }
+#: the experiments with an authors' setting (a packaged `<name>-authors` config)
+AUTHORS = tuple(name for name in EXPERIMENTS if not name.startswith("toy_maze-"))
 SETTINGS = ("paper", "defaults", "authors")
 #: fields a "defaults" experiment keeps from its packaged config (dotted names)
 DEFINING = ("env", "env_options", "curriculum", "steps", "pcl.strategy",
@@ -88,6 +101,8 @@ PAPER = {
     "square21-pcl-multiweighted-adaptive": "0.304",
     **{name: "not in the paper" for name in ("dc_motor-mega", "dc_motor-vds",
                                               "square21-mega", "square21-vds")},
+    **{name: "not in the paper (MEGA's paper: MEGA and OMEGA far ahead of HER on the "
+             "desired goals)" for name in EXPERIMENTS if name.startswith("toy_maze-")},
 }
 #: the coverage whose first evaluated step the comparison of curricula reports
 REACH_LEVEL = 0.5
@@ -109,6 +124,9 @@ def experiment_config(name: str, setting: str, seeds: int, steps: int | None = N
 
     if setting not in SETTINGS:
         raise ValueError(f"unknown setting {setting!r}; choose from {', '.join(SETTINGS)}")
+    if setting == "authors" and name not in AUTHORS:
+        raise ValueError(f"{name} has no authors' setting (not in the paper): run it "
+                         "under --settings paper")
     data = load_file(f"{name}-authors" if setting == "authors" else name)
     if setting == "defaults":
         packaged, data = from_dict(data), {}

@@ -37,7 +37,7 @@ def test_the_paper_setting_keeps_the_packaged_hyperparameters_and_defaults_drops
         experiments.experiment_config(name, "tuned", seeds=1)
 
 
-@pytest.mark.parametrize("name", list(experiments.EXPERIMENTS))
+@pytest.mark.parametrize("name", experiments.AUTHORS)
 def test_the_authors_setting_is_the_paper_setting_plus_the_authors_setup(name):
     """Every experiment has a packaged `<name>-authors` config: the paper's exp_1 values
     laid over the authors' setup (gSDE SAC, no HER, their env, their evaluator)."""

@@ -310,7 +310,9 @@ def test_tensorboard_events_beside_the_metrics(finished_run):
 @pytest.mark.parametrize("name", packaged_configs())
 def test_packaged_configs_resolve_and_print_back(runner, name, tmp_path):
     config = resolve(name)
-    assert config.steps == 150_000 and config.seeds == 3
+    # the paper's run length and seeds; the toy maze's are mrl's
+    expected = (2_500_000, 5) if name.startswith("toy_maze-") else (150_000, 3)
+    assert (config.steps, config.seeds) == expected
     shown = runner.invoke(app, ["config", "show", "--config", name])
     assert shown.exit_code == 0, shown.output
     file = tmp_path / "shown.toml"
