@@ -140,9 +140,23 @@ def plot_goals(run: Path, stem: Path) -> list[Path]:
     return save(fig, stem)
 
 
+def is_maze(env) -> bool:
+    """Whether `draw_maze` can draw the env: a point maze (walls as cells) or a toy
+    maze (walls as segments)."""
+    return hasattr(env, "layout") or hasattr(env, "wall_segments")
+
+
 def draw_maze(ax, env) -> None:
-    """The walls of a point maze (any env with `layout`, `cell_to_xy` and
-    `maze_size_scaling`) as grey squares, axes equal."""
+    """The walls of a maze, axes equal: a toy maze's segments (any env with
+    `wall_segments`) as lines, a point maze's cells (any env with `layout`, `cell_to_xy`
+    and `maze_size_scaling`) as grey squares."""
+    if hasattr(env, "wall_segments"):
+        for (x0, y0), (x1, y1) in env.wall_segments():
+            ax.plot([x0, x1], [y0, y1], color="0.25", linewidth=2, solid_capstyle="round")
+        ax.set_xlim(env.goal_low[0] - 0.1, env.goal_high[0] + 0.1)
+        ax.set_ylim(env.goal_low[1] - 0.1, env.goal_high[1] + 0.1)
+        ax.set_aspect("equal")
+        return
     walls = np.argwhere(np.array([[cell == 1 for cell in row] for row in env.layout]))
     size = env.maze_size_scaling
     for x, y in env.cell_to_xy(walls):
@@ -163,7 +177,7 @@ def plot_trajectories(env, goals: np.ndarray, paths: np.ndarray, success: np.nda
     palette = matplotlib.colormaps["tab20"](np.linspace(0, 1, goal_index.max() + 2)[:-1])
     colors = palette[goal_index.reshape(-1)]
     outcome = np.where(success > 0, "tab:green", "tab:red")
-    if goals.shape[1] == 2 and hasattr(env, "layout"):
+    if goals.shape[1] == 2 and is_maze(env):
         fig = Figure(figsize=(6, 6))
         ax = fig.subplots()
         draw_maze(ax, env)
@@ -185,6 +199,27 @@ def plot_trajectories(env, goals: np.ndarray, paths: np.ndarray, success: np.nda
         ax.set_ylabel("achieved goal")
     ax.set_title(title or f"evaluation episodes: {int(success.sum())} of {len(goals)} "
                  "succeeded", fontsize=9)
+    fig.tight_layout()
+    return save(fig, stem)
+
+
+def plot_task(env, stem: Path, samples: int = 500, title: str = "") -> list[Path]:
+    """A maze task: its walls, `samples` starts (`env.reset`) and desired goals
+    (`sample_desired_goal`) as dots, and the evaluation goals as crosses, saved as
+    `stem`.png/.pdf (docs/figures/toy_maze.png)."""
+    import jax
+
+    keys = jax.random.split(jax.random.key(0), samples)
+    starts = np.asarray(jax.jit(jax.vmap(env.reset))(keys).obs)[:, :2]
+    desired = np.asarray(jax.jit(jax.vmap(env.sample_desired_goal))(keys))
+    fig = Figure(figsize=(5.5, 5.5))
+    ax = fig.subplots()
+    draw_maze(ax, env)
+    ax.plot(*starts.T, ".", color="tab:green", markersize=2, label="starts")
+    ax.plot(*desired.T, ".", color="tab:red", markersize=2, label="desired goals")
+    ax.plot(*env.eval_goals().T, "x", color="k", markersize=4, label="evaluation goals")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(0.0, -0.08), ncol=3)
+    ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return save(fig, stem)
 

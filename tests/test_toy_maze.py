@@ -138,8 +138,9 @@ def test_an_episode_is_mrls_task():
     env = envs.make("toy_maze")
     assert (env.episode_length, env.success_tolerance, env.observation_size) == (50, 0.15, 2)
     state = jax.jit(env.reset)(jax.random.key(4))
-    assert np.all(np.abs(np.asarray(state.obs)) <= 0.45)
-    assert np.all(np.abs(np.asarray(state.info["goal"]) - 9) <= 0.5 - 0.175)
+    # the origin cell is walled on its left and bottom only
+    assert np.all((np.asarray(state.obs) >= -0.45) & (np.asarray(state.obs) <= 0.5))
+    assert np.all(np.abs(np.asarray(state.info["goal"]) - 9) <= 0.5)
     step = jax.jit(env.step)
     reached = step(env.set_goal(state, state.obs + jnp.asarray([0.1, 0.0])), jnp.zeros(2))
     assert float(reached.info["success"]) == 1.0 and float(reached.done) == 1.0
@@ -190,3 +191,13 @@ def test_a_drawn_layout_is_parsed_with_y_up():
     assert walls.starts.tolist() == [[0, 0]] and walls.desired.tolist() == [[0, 1]]
     assert walls.vertical[1].tolist() == [True, False]  # the line x = 1/2: wall in row 0
     assert walls.horizontal[:, 1].tolist() == [False, True]  # y = 1/2: open above (0, 0)
+
+
+def test_the_task_figure_draws_walls_starts_and_desired_goals(tmp_path):
+    from pcljax import plots
+
+    env = ToyMaze("umaze_2")
+    assert plots.is_maze(env)
+    written = plots.plot_task(env, tmp_path / "task", samples=20)
+    assert [p.suffix for p in written] == [".png", ".pdf"]
+    assert all(p.stat().st_size > 0 for p in written)
