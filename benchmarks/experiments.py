@@ -75,6 +75,8 @@ EXPERIMENTS = {
     "toy_maze-uniform": "Toy maze",
     "toy_maze-box": "Toy maze",
     "toy_maze-pcl": "Toy maze",
+    "toy_maze-pcl-mdn": "Toy maze",
+    "toy_maze-pcl-uniform": "Toy maze",
     "toy_maze-mega": "Toy maze",
     "toy_maze-omega": "Toy maze",
     "toy_maze-vds": "Toy maze",
