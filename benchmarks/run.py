@@ -12,9 +12,9 @@ Sections:
               ensemble; also MEGA's OMEGA estimate, `mega_omega`): time, FLOPs (XLA
               cost analysis) and achieved GFLOP/s as a fraction of the peak
   loop        env steps/s of the training loop (--curricula: uniform, PCL, MEGA and VDS;
-              DC motor and the 21x21 maze), compile apart, 1 run and vmapped batches of
-              runs, a batch whose runs differ in traced hyperparameters, and the loop's
-              FLOP lower bound
+              DC motor, the 21x21 maze and the toy maze), compile apart, 1 run and
+              vmapped batches of runs, a batch whose runs differ in traced
+              hyperparameters, and the loop's FLOP lower bound
   baselines   SB3 and sbx SAC (when installed: pip install -e .[baselines]) on the same
               tasks and SAC settings, against ours (uniform and PCL), as ratios
   peers       brax's SAC (a dependency) and rejax's (pip install -e .[peers]), the JAX-native
@@ -51,7 +51,8 @@ def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a quarter of the steps")
     parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
-    parser.add_argument("--envs", nargs="+", default=["dc_motor", "point_maze/square21"])
+    parser.add_argument("--envs", nargs="+",
+                        default=["dc_motor", "point_maze/square21", "toy_maze"])
     parser.add_argument("--configs", nargs="+", default=["medium", "paper"],
                         choices=list(LOOP_STEPS), help="agent settings of the loop section")
     parser.add_argument("--agent", default="sac",

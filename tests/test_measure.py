@@ -36,3 +36,21 @@ def test_flops_per_env_step_reads_result_files_from_before_scheduled_calls():
     loop = {"curriculum": "mega", "schedule": {**SCHEDULE, "learn_every": 1000}}
     by_hand = 2.0 / 4 + 0.5 + 40.0 / 200 + 10.0 / 1000
     assert measure.flops_per_env_step(COMPONENTS, loop) == pytest.approx(by_hand * 1e9)
+
+
+def test_the_loop_section_has_toy_maze_rows_that_build(monkeypatch):
+    """`benchmarks.run`'s loop rows by default cover the toy maze beside the DC motor and
+    the MJX maze, at 1 and 16 runs; the toy maze's loop programs build and step (nothing
+    is timed here)."""
+    from benchmarks import run
+
+    monkeypatch.setattr("sys.argv", ["benchmarks.run"])
+    args = run.parse_args()
+    assert {"dc_motor", "point_maze/square21", "toy_maze"} <= set(args.envs)
+    assert {1, 16} <= set(args.runs)
+    monkeypatch.setitem(measure.SAC_SETTINGS, "tiny", ([8], 16, 2))
+    for runs in (1, 16):
+        program = measure.loop_program("toy_maze", "uniform", "tiny", runs, 100)
+        state = program.program.init(program.keys, program.hp)
+        state, _ = program.step(state)
+        assert int(state.env_steps) == program.iterations * program.config.num_envs
