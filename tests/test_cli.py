@@ -40,6 +40,12 @@ def refuse(runner, tmp_path, *args, match):
     (["--set", "env_options.episode_length=5"], "shorter than the success hold"),
     (["--set", "checkpoint_every=0"], "checkpoint_every must be > 0"),
     (["--set", "env_options.dynamics=rk4"], "unknown dynamics 'rk4'"),
+    (["--env", "toy_maze", "--set", "env_options.layout=spiral"],
+     "unknown toy maze layout 'spiral'"),
+    (["--env", "toy_maze", "--set", "env_options.desired_cells=[[12, 3]]"],
+     "desired cell (12, 3) is not a free cell of the toy maze square_large"),
+    (["--env", "point_maze/u", "--set", "env_options.desired_cells=[[0, 0]]"],
+     "desired_cells: cell (0, 0) is not a free cell of maze u"),
     (["--set", "env_options.reward=shaped"], "unknown reward 'shaped'"),
     (["--set", "env_options.success_hold=201"], "shorter than the success hold"),
     (["--set", "sac.exploration=ou"], "sac.exploration must be gaussian or gsde"),
@@ -205,6 +211,24 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
     again = runner.invoke(app, ["train", "--steps", "800", "--out", str(out), "--config",
                                 str(config), "--no-progress", "--overwrite", *sets])
     assert again.exit_code == 0, again.output
+
+
+def test_the_toy_maze_trains_and_evaluates_only_goals_in_its_goal_space(runner, tmp_path,
+                                                                         tiny_overrides):
+    """`pcljax train --env toy_maze` runs; `pcljax eval` measures its desired goals and
+    refuses a goal outside the maze (exit 2, one line)."""
+    out = tmp_path / "run"
+    sets = [a for o in tiny_overrides for a in ("--set", o)]
+    trained = runner.invoke(app, ["train", "--env", "toy_maze", "--steps", "400", "--out",
+                                  str(out), "--no-progress", *sets])
+    assert trained.exit_code == 0, trained.output
+    report = runner.invoke(app, ["eval", str(out), "--json"])
+    assert report.exit_code == 0, report.output
+    goals = np.array(json.loads(report.stdout)["goals"])
+    assert goals.shape == (9, 2) and np.all(np.abs(goals - 9) <= 0.25)
+    outside = runner.invoke(app, ["eval", str(out), "--goals", "12,3"])
+    lines = outside.stderr.strip().splitlines()
+    assert outside.exit_code == 2 and len(lines) == 1 and "outside the goal space" in lines[0]
 
 
 def test_the_config_options_are_the_same_for_train_sweep_and_config_show(runner):
