@@ -11,16 +11,22 @@ wall stops at the first wall it meets, backs off by a repulsion drawn uniformly 
 a move ends on the wall it meets. Lines are found as mrl finds them, to the same
 floating-point rules: the cell of a point is `round(x), round(y)` (half to even), the
 move crosses a grid line where that cell changes, and the cell before a crossing at
-fraction r of the move is that of c + 0.999 r d. Moves are shorter than a cell, so a
-move crosses at most one line per axis; a fixed sequence of four sub-moves, each a few
-array lookups, reproduces mrl's recursion without branches or loops of data-dependent
-length.
+fraction r of the move is that of c + 0.999 r d (so, as in mrl, a diagonal move that
+crosses two lines within 0.001 of a cell's corner may slip past it). Moves are shorter
+than a cell, so a move crosses at most one line per axis; a loop of four sub-moves, each
+a few array lookups, reproduces mrl's recursion without branches or data-dependent
+lengths. Two guards keep float32 on mrl's float64 path (float64 reproduces mrl's
+recorded steps to 1e-15): the cell before a crossing is the start's cell along the
+crossing's axis (what c + 0.999 r d gives exactly, but not in float32 within ~1e-4 of
+the line), and a stopped point stays on the near side of the wall even where the
+repulsion is below float32's resolution.
 
 The task (mrl's `PointMaze2D`): 50-step episodes; observation and achieved goal are
 the position (x, y); success when the distance to the goal is below 0.15; the start is
 uniform in the start cell (the origin) at least 0.05 from its walls, and the desired
 goal is uniform in the desired cell (the far cell (9, 9) of `square_large`) at least
-0.175 from its walls (mrl's `sample_goal(min_wall_dist=0.025 + 0.15)`), each drawn by
+0.175 from its walls (mrl's `sample_goal(min_wall_dist=0.025 + 0.15)`; open sides need
+no clearance), each drawn by
 mrl's rejection rule: a point is kept if a move of the clearance towards its nearest
 corner meets no wall. The base class ends an episode at success, as mrl's evaluation
 episodes end and as `--first_visit_succ` treats training episodes.
