@@ -29,9 +29,10 @@ def fail(message: str, code: int = 2) -> None:
 #: take them (`with_config_options`), each as a keyword of `resolve_options`
 CONFIG_OPTIONS = {
     "env": Annotated[str | None, typer.Option(
-        help="dc_motor (default) or point_maze/MAZE, MAZE one of u, medium, large, "
-             "u_diverse_g, medium_diverse_g, large_diverse_g, bidirectional, square21.")],
-    "curriculum": Annotated[str | None, typer.Option(help="uniform, pcl, mega or vds.")],
+        help="dc_motor (default), toy_maze (its layout: --set env_options.layout=...) or "
+             "point_maze/MAZE, MAZE one of u, medium, large, u_diverse_g, "
+             "medium_diverse_g, large_diverse_g, bidirectional, square21.")],
+    "curriculum": Annotated[str | None, typer.Option(help="uniform, box, pcl, mega or vds.")],
     "agent": Annotated[str | None, typer.Option(
         help="sac or td3 (its settings: the config section of that name).")],
     "steps": Annotated[int | None, typer.Option(help="Env steps per run.")],
