@@ -212,6 +212,7 @@ def sweep(
     objective is final coverage. Other values come from the config and options."""
     import optuna
 
+    from pcljax import studies
     from pcljax import sweep as tuning
     from pcljax.config_fields import ConfigError
     from pcljax.stops import stop_requests
@@ -224,17 +225,17 @@ def sweep(
         tuning.check_base(base, trials, batch, space, stale_after)
         from pcljax.trainer import make_train
         make_train(base)  # refuses an unknown env/curriculum before the study is made
-        opened = tuning.open_study(study, storage, base, space, prune, sampler_seed)
+        opened = studies.open_study(study, storage, base, space, prune, sampler_seed)
     except (ConfigError, ValueError) as error:
         fail(str(error))
-    console.print(f"study {study!r} in {tuning.shown(storage)}: "
-                  f"{tuning.finished_trials(opened)} of {trials} trials finished")
+    console.print(f"study {study!r} in {studies.shown(storage)}: "
+                  f"{studies.finished_trials(opened)} of {trials} trials finished")
     with stop_requests(console, "stopping after this chunk (unfinished trials are queued "
                        "again)") as stop:
         try:
             tuning.sweep(base, opened, trials, batch, space, console.print, stop, stale_after)
         except KeyboardInterrupt:
-            fail(f"interrupted; running trials are queued again in {tuning.shown(storage)}",
+            fail(f"interrupted; running trials are queued again in {studies.shown(storage)}",
                  code=130)
     if any(t.state == optuna.trial.TrialState.COMPLETE for t in opened.trials):
         best = opened.best_trial
@@ -242,7 +243,7 @@ def sweep(
         typer.echo(" ".join(f"--set '{item}'" for item in tuning.best_overrides(opened)))
     if stop.is_set():
         console.print(f"stopped; continue with the same command (--study {study} "
-                      f"--storage {tuning.shown(storage)})")
+                      f"--storage {studies.shown(storage)})")
         raise typer.Exit(130)
 
 

@@ -485,7 +485,7 @@ def test_an_immutable_run_folder_and_a_name_too_long(runner, finished, tmp_path)
 OPEN_STUDY = """
 import sys, time
 from pathlib import Path
-from pcljax import sweep
+from pcljax import studies, sweep
 from pcljax.config_files import resolve
 base = resolve(overrides=["steps=800"])
 start = Path(sys.argv[1])
@@ -493,7 +493,7 @@ start = Path(sys.argv[1])
 while not start.exists():
     time.sleep(0.001)
 for storage in sys.argv[3:]:
-    study = sweep.open_study("s", storage, base, "paper", True)
+    study = studies.open_study("s", storage, base, "paper", True)
     print(storage, study.user_attrs["space"])
 """
 

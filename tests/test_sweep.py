@@ -13,7 +13,7 @@ import pytest
 from optuna.trial import TrialState
 from typer.testing import CliRunner
 
-from pcljax import sweep
+from pcljax import studies, sweep
 from pcljax.cli import app
 from pcljax.config_fields import ConfigError
 from pcljax.config_files import resolve
@@ -41,9 +41,9 @@ def test_sweep_runs_resumes_and_stops_at_its_trial_count(base, tmp_path):
     """2 trials, one finished per call: the second call reopens the study from its
     SQLite file and adds one; a third call has nothing left to do."""
     url = storage_url(tmp_path)
-    study = sweep.open_study("s", url, base, "traced", pruning=True, sampler_seed=0)
+    study = studies.open_study("s", url, base, "traced", pruning=True, sampler_seed=0)
     assert sweep.sweep(base, study, trials=1, batch=2, space="traced", log=lambda _: None) == 1
-    reopened = sweep.open_study("s", url, base, "traced", pruning=True)
+    reopened = studies.open_study("s", url, base, "traced", pruning=True)
     assert sweep.sweep(base, reopened, trials=2, batch=2, space="traced",
                        log=lambda _: None) == 1
     assert sweep.sweep(base, reopened, trials=2, batch=2, space="traced",
@@ -61,7 +61,7 @@ def test_sweep_runs_resumes_and_stops_at_its_trial_count(base, tmp_path):
 
 
 def test_stopped_trials_are_queued_again_with_their_values(base, tmp_path):
-    study = sweep.open_study("s", storage_url(tmp_path), base, "traced", pruning=False,
+    study = studies.open_study("s", storage_url(tmp_path), base, "traced", pruning=False,
                              sampler_seed=1)
     stop = threading.Event()
     sweep.sweep(base, study, trials=2, batch=2, space="traced",
@@ -76,12 +76,12 @@ def test_stopped_trials_are_queued_again_with_their_values(base, tmp_path):
 
 
 def test_abandoned_trials_are_retried_once_their_heartbeat_is_stale(base, tmp_path):
-    study = sweep.open_study("s", storage_url(tmp_path), base, "traced", pruning=False)
+    study = studies.open_study("s", storage_url(tmp_path), base, "traced", pruning=False)
     dead, alive = study.ask(), study.ask()
-    for trial, beat in ((dead, time.time() - sweep.STALE_SECONDS - 5), (alive, time.time())):
+    for trial, beat in ((dead, time.time() - studies.STALE_SECONDS - 5), (alive, time.time())):
         trial.suggest_float("sac.learning_rate", 4e-6, 1e-3, log=True)
         trial.set_user_attr("heartbeat", beat)
-    assert sweep.retry_abandoned(study) == 1
+    assert studies.retry_abandoned(study) == 1
     assert states(study) == [TrialState.FAIL, TrialState.RUNNING, TrialState.WAITING]
     retry = study.ask()  # the queued trial, suggesting the dead one's value
     assert retry.suggest_float("sac.learning_rate", 4e-6, 1e-3, log=True) == \
@@ -208,20 +208,20 @@ def test_shape_key_separates_programs_and_best_overrides_reproduce_a_trial():
 
 def test_study_refuses_another_base_config_or_storage(base, tmp_path):
     url = storage_url(tmp_path)
-    sweep.open_study("s", url, base, "traced", pruning=True)
+    studies.open_study("s", url, base, "traced", pruning=True)
     other = resolve(overrides=["sac.tau=0.01"], steps=STEPS)
     with pytest.raises(ConfigError, match="another base config"):
-        sweep.open_study("s", url, other, "traced", pruning=True)
+        studies.open_study("s", url, other, "traced", pruning=True)
     with pytest.raises(ConfigError, match="another space"):
-        sweep.open_study("s", url, base, "paper", pruning=True)
+        studies.open_study("s", url, base, "paper", pruning=True)
     with pytest.raises(ConfigError, match="neither an RDB URL"):
-        sweep.open_storage(str(tmp_path / "sweep.db"))
+        studies.open_storage(str(tmp_path / "sweep.db"))
     # a driver that is not installed (psycopg2: the postgres extra brings psycopg 3)
     if importlib.util.find_spec("psycopg2") is None:
         with pytest.raises(ConfigError, match=r"storage postgresql\+psycopg2://u:\*\*\*@h/db: "
                            r"its database driver is not installed \(PostgreSQL: pip install"):
-            sweep.open_storage("postgresql+psycopg2://u:secret@h/db")
-    assert sweep.shown("postgresql+psycopg://u:secret@h:5432/db") == \
+            studies.open_storage("postgresql+psycopg2://u:secret@h/db")
+    assert studies.shown("postgresql+psycopg://u:secret@h:5432/db") == \
         "postgresql+psycopg://u:***@h:5432/db"
 
 
@@ -235,7 +235,7 @@ def test_cli_sweep_on_a_journal_file(tmp_path, tiny_overrides):
     assert "best: trial" in result.output and "--set 'sac.learning_rate=" in result.output
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 0 and "2 of 2 trials finished" in again.output
-    study = optuna.load_study(study_name="pcljax", storage=sweep.open_storage(
+    study = optuna.load_study(study_name="pcljax", storage=studies.open_storage(
         f"journal:{journal}"))
     assert states(study) == [TrialState.COMPLETE] * 2
     assert json.loads(json.dumps(study.user_attrs["base_config"]))["steps"] == STEPS

@@ -20,7 +20,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from pcljax import sweep
+from pcljax import studies, sweep
 from pcljax.config_files import resolve
 
 pytest.importorskip("psycopg", reason="needs the postgres extra: pip install 'pcljax[postgres]'")
@@ -132,7 +132,7 @@ def test_two_workers_on_postgres_one_killed_mid_trial(postgres_url, tiny_overrid
                 if training is None:  # the study exists once a trial is asked
                     continue
                 study = study or optuna.load_study(study_name="s",
-                                                   storage=sweep.open_storage(postgres_url))
+                                                   storage=studies.open_storage(postgres_url))
                 trial = study.get_trials(deepcopy=False)[int(training[1])]
                 if trial.intermediate_values:
                     os.kill(process.pid, signal.SIGKILL)
@@ -152,7 +152,7 @@ def test_two_workers_on_postgres_one_killed_mid_trial(postgres_url, tiny_overrid
     output = logs[1 - killed_worker].read_text()
     assert other.returncode == 0, output
     assert "1 abandoned trial(s) queued again" in output
-    study = optuna.load_study(study_name="s", storage=sweep.open_storage(postgres_url))
+    study = optuna.load_study(study_name="s", storage=studies.open_storage(postgres_url))
     by_state = {s: [t for t in study.get_trials() if t.state == s] for s in TrialState}
     (killed,), (retry,) = by_state[TrialState.FAIL], [
         t for t in by_state[TrialState.COMPLETE] if "retry_of" in t.user_attrs]
@@ -160,11 +160,11 @@ def test_two_workers_on_postgres_one_killed_mid_trial(postgres_url, tiny_overrid
     assert retry.user_attrs["retry_of"] == killed.number and retry.params == killed.params
     assert len(by_state[TrialState.COMPLETE]) == trials
     assert not by_state[TrialState.RUNNING] and not by_state[TrialState.WAITING]
-    assert sweep.finished_trials(study) == trials
+    assert studies.finished_trials(study) == trials
 
     # the same values trained by one process on sqlite
     base = resolve(overrides=tiny_overrides, steps=STEPS, seeds=2)
-    local = sweep.open_study("s", f"sqlite:///{tmp_path / 'sweep.db'}", base, "traced",
+    local = studies.open_study("s", f"sqlite:///{tmp_path / 'sweep.db'}", base, "traced",
                              pruning=False)
     for trial in by_state[TrialState.COMPLETE]:
         local.enqueue_trial(trial.params)
