@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -178,7 +179,8 @@ def main(argv: list[str] | None = None) -> None:
     flips = np.abs(np.diff(per_goal_success, axis=1)).mean(axis=1)  # [K, goals]
     coverage = success.mean(axis=2)  # [K, U]
     report = {
-        "command": "python -m benchmarks.eval_gap " + " ".join(argv or []),
+        "command": " ".join(["python -m benchmarks.eval_gap",
+                             *(sys.argv[1:] if argv is None else argv)]),
         "machine": f"{platform.machine()} {jax.devices()[0].device_kind}",
         "jax": jax.__version__,
         "config": {"steps": args.steps, "seeds": args.seeds, "snapshots": args.snapshots,
