@@ -14,7 +14,8 @@ Sections:
   loop        env steps/s of the training loop (--curricula: uniform, PCL, MEGA and VDS;
               DC motor, the 21x21 maze and the toy maze), compile apart, 1 run and
               vmapped batches of runs, a batch whose runs differ in traced
-              hyperparameters, and the loop's FLOP lower bound
+              hyperparameters, and the loop's FLOP lower bound; `--variants` times
+              option sets beside each plain row ("vs plain": their ratio to it)
   baselines   SB3 and sbx SAC (when installed: pip install -e .[baselines]) on the same
               tasks and SAC settings, against ours (uniform and PCL), as ratios
   peers       brax's SAC (a dependency) and rejax's (pip install -e .[peers]), the JAX-native
@@ -69,6 +70,10 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--repeats", type=int, default=1,
                         help="chunks timed one after another per loop row (the median is "
                         "reported; this machine's run-to-run noise is about 10%%)")
+    parser.add_argument("--variants", nargs="+", default=[], metavar="NAME=VALUE[,...]",
+                        help="option sets (comma-separated overrides), each timed beside "
+                        "every plain loop row, e.g. sac.actor_ema_rate=0.01 "
+                        "sac.critic_layer_norm=true,sac.actor_layer_norm=true")
     parser.add_argument("--hp-batch", type=int, default=4,
                         help="runs of the batch with differing hyperparameters (0: none)")
     parser.add_argument("--baseline-configs", nargs="+", default=["small", "medium", "paper"],
@@ -90,6 +95,8 @@ def table(rows: list[dict], columns: dict[str, str]) -> str:
     def cell(value):
         if isinstance(value, float):
             return f"{value:.3g}" if abs(value) < 100 else f"{value:.0f}"
+        if isinstance(value, list):
+            return ", ".join(map(str, value))
         return "" if value is None else str(value)
 
     lines = ["| " + " | ".join(columns.values()) + " |",
@@ -159,7 +166,8 @@ def main() -> None:
         return measured_row(env, config, curriculum, 1)
 
     def loop(env: str, config: str, curriculum: str, runs: int, spread: bool = False,
-             extra: tuple[str, ...] = (), desynchronise: bool = False):
+             extra: tuple[str, ...] = (), desynchronise: bool = False,
+             plain: dict | None = None):
         hp_batch = (lambda c: spread_hyperparameters(c, runs)) if spread else None
         row = measure.loop_throughput(env, curriculum, config, runs,
                                       int(LOOP_STEPS[config] * scale * 4), hp_batch, extra,
@@ -169,6 +177,7 @@ def main() -> None:
         row["time_over_bound"] = row["bound_steps_per_s"] / row["steps_per_s"]
         single = one_run_row(env, config, curriculum)  # one run always updates vmapped
         row["vs_one_run"] = row["steps_per_s"] / single["steps_per_s"] if single else None
+        row["vs_plain"] = row["steps_per_s"] / plain["steps_per_s"] if plain else None
         if not loop_rows:
             print(table([], LOOP_COLUMNS), flush=True)
         loop_rows.append(row)
@@ -182,7 +191,10 @@ def main() -> None:
             for config in args.configs:
                 for curriculum in args.curricula:
                     for runs in args.runs:
-                        loop(env, config, curriculum, runs)
+                        plain = loop(env, config, curriculum, runs)
+                        for variant in args.variants:
+                            loop(env, config, curriculum, runs,
+                                 extra=tuple(variant.split(",")), plain=plain)
                         if args.desynchronise and runs > 1:
                             loop(env, config, curriculum, runs, desynchronise=True)
                     if curriculum == "pcl" and args.hp_batch and env == args.envs[0]:
@@ -266,9 +278,10 @@ def main() -> None:
 
 LOOP_COLUMNS = {"env": "env", "config": "config", "curriculum": "curriculum",
                 "runs": "runs", "hp_batch": "varied hp", "desynchronised": "desync",
-                "run_updates": "run updates",
+                "run_updates": "run updates", "extra": "options",
                 "steps_per_s": "env steps/s",
                 "per_run_steps_per_s": "per run", "vs_one_run": "vs 1 run",
+                "vs_plain": "vs plain",
                 "compile_s": "compile s", "bound_steps_per_s": "FLOP bound steps/s",
                 "time_over_bound": "time / bound", "devices": "devices"}
 
