@@ -112,6 +112,16 @@ class AgentConfig:
 class SACConfig(AgentConfig):
     """Soft actor-critic (`pcljax.sac`), the default agent."""
 
+    actor_ema_rate: float = traced(0.01)
+    """Rate r of an exponential moving average of the actor's parameters (as in
+    `AgentConfig`; SAC's default averages).
+
+    0.01 (about the last 100 updates) rather than 1: on the DC motor a frozen actor
+    settles the speed at a fixed point whose error is about the success tolerance and
+    moves by several tolerances from one update to the next, so the online actor's
+    coverage swings by 0.2 between evaluations; the average holds still (docs/results.md,
+    "Remedies for the swing"). Training acts with the online actor either way.
+    """
     init_temperature: float = traced(0.1)
     """Entropy temperature at the start.
 

@@ -252,8 +252,11 @@ def folder_format(path: str | Path) -> int:
 
 def config_data(path: str | Path, folder_format: int) -> dict:
     """The config of a run folder of `folder_format` as a dict of today's fields (before
-    format 7, gSDE's redraw period counted steps of each env)."""
+    format 7, gSDE's redraw period counted steps of each env; a SAC section without
+    `actor_ema_rate` was written before SAC's default averaged the actor: 1, none)."""
     data = json.loads((Path(path) / CONFIG_FILE).read_text())
+    if isinstance(data.get("sac"), dict):
+        data["sac"].setdefault("actor_ema_rate", 1.0)
     if folder_format < 7 and isinstance(data.get("sac"), dict) and \
             "gsde_resample_every" in data["sac"]:
         every = data["sac"].pop("gsde_resample_every")

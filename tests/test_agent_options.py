@@ -1,6 +1,8 @@
 """The agents' shared options against independent references: the actor's moving
 average (a numpy recurrence; what evaluation and the saved policy act with)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -49,13 +51,19 @@ def test_the_actor_average_follows_its_recurrence(agent_batch, name):
     assert not np.allclose(leaves(averaged.actor_ema)[-1], leaves(averaged.actor_params)[-1])
 
 
-def test_no_average_is_kept_by_default(tiny_config):
-    """At the default rate (1) the state holds no average: checkpoints keep their
-    structure."""
-    trainer = make_train(tiny_config)
-    state = jax.eval_shape(trainer.init, run_keys(tiny_config),
-                           stack_hyperparameters(tiny_config))
-    assert state.runs.agent.actor_ema is None
+def test_no_average_is_kept_at_rate_1(tiny_config):
+    """At rate 1 (TD3's default; SAC's under the paper's and authors' configs) the state
+    holds no average: checkpoints keep the structure of a run without the option. SAC's
+    default averages."""
+    assert resolve(agent="td3").td3.actor_ema_rate == 1.0
+    assert resolve("dc_motor-uniform").sac.actor_ema_rate == 1.0
+    assert resolve().sac.actor_ema_rate == 0.01
+    online = dataclasses.replace(tiny_config, sac=dataclasses.replace(tiny_config.sac,
+                                                                        actor_ema_rate=1.0))
+    for config, kept in ((online, False), (tiny_config, True)):
+        trainer = make_train(config)
+        state = jax.eval_shape(trainer.init, run_keys(config), stack_hyperparameters(config))
+        assert (state.runs.agent.actor_ema is not None) == kept
 
 
 def first_kernel_mean(params) -> jax.Array:
