@@ -485,7 +485,7 @@ def test_an_immutable_run_folder_and_a_name_too_long(runner, finished, tmp_path)
 OPEN_STUDY = """
 import sys, time
 from pathlib import Path
-from pcljax import studies, sweep
+from pcljax import studies
 from pcljax.config_files import resolve
 base = resolve(overrides=["steps=800"])
 start = Path(sys.argv[1])
@@ -518,7 +518,7 @@ def test_two_sweep_workers_create_one_new_storage_at_once(tmp_path):
         assert stdout.split() == [storages[0], "paper", storages[1], "paper"]
     import optuna
 
-    from pcljax.sweep import open_storage
+    from pcljax.studies import open_storage
 
     for storage in storages:
         assert optuna.study.get_all_study_names(open_storage(storage)) == ["s"]
