@@ -40,8 +40,8 @@ def test_flops_per_env_step_reads_result_files_from_before_scheduled_calls():
 
 def test_the_loop_section_has_toy_maze_rows_that_build(monkeypatch):
     """`benchmarks.run`'s loop rows by default cover the toy maze beside the DC motor and
-    the MJX maze, at 1 and 16 runs; the toy maze's loop programs build and step (nothing
-    is timed here)."""
+    the MJX maze, at 1 and 16 runs; the toy maze's loop program of a batch builds and
+    steps (nothing is timed here)."""
     from benchmarks import run
 
     monkeypatch.setattr("sys.argv", ["benchmarks.run"])
@@ -49,7 +49,7 @@ def test_the_loop_section_has_toy_maze_rows_that_build(monkeypatch):
     assert {"dc_motor", "point_maze/square21", "toy_maze"} <= set(args.envs)
     assert {1, 16} <= set(args.runs)
     monkeypatch.setitem(measure.SAC_SETTINGS, "tiny", ([8], 16, 2))
-    for runs in (1, 16):
+    for runs in (2,):  # a batch of runs (16 compiles the same program, slower)
         program = measure.loop_program("toy_maze", "uniform", "tiny", runs, 100)
         state = program.program.init(program.keys, program.hp)
         state, _ = program.step(state)

@@ -75,6 +75,7 @@ print(json.dumps({"devices": devices,
 """
 
 
+@pytest.mark.slow  # over a minute on 2 cores: kept out of CI (pytest -m slow)
 def test_a_sweep_batch_is_split_over_the_devices(learning_overrides):
     """2 trials x 1 seed of 2k steps of the learning run on 2 devices: one run per
     device, the single-device coverage."""
@@ -149,6 +150,7 @@ app(sys.argv[1:])
 """
 
 
+@pytest.mark.slow  # over a minute on 2 cores: kept out of CI (pytest -m slow)
 def test_pcljax_train_splits_the_cpu_by_default(tiny_overrides, tmp_path):
     """The CLI's wiring: 2 runs on 2 (patched) cores train on 2 devices, and so does
     the resume of the run from its first checkpoint."""

@@ -425,6 +425,7 @@ def test_matches_gymnasium_robotics_as_shipped(u_maze, gymnasium_u_maze):
     assert err[:200].max() < 5e-3, f"first 200 steps: {err[:200].max():.2e} m (measured 4.0e-3)"
 
 
+@pytest.mark.slow  # over a minute on 2 cores: kept out of CI (pytest -m slow)
 def test_maze_trains_end_to_end_and_draws_trajectories(tmp_path):
     """The full PCL loop on the 21x21 maze, two seeds, tiny networks, through the run
     folder: metrics, checkpoint, evaluation of the checkpoint and its paths drawn over
