@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+import optuna
+
 from pcljax.config import TrainConfig
 from pcljax.config_fields import ConfigError
 from pcljax.config_files import to_dict
@@ -35,8 +38,6 @@ def shown(url: str) -> str:
 def open_storage(url: str):
     """An Optuna storage: an RDB URL (`sqlite:///sweep.db`, `postgresql+psycopg://...`)
     or `journal:PATH` (a journal file, for file systems several machines share)."""
-    import optuna
-
     if url.startswith("journal:"):
         from optuna.storages.journal import JournalFileBackend
 
@@ -63,12 +64,43 @@ def _created_meanwhile(error: BaseException) -> bool:
     """Whether opening a storage or study failed because another worker was creating
     the same tables, version row or study at that moment (SQLAlchemy's "already
     exists", "UNIQUE constraint", "database is locked"; Optuna's duplicated study)."""
-    import optuna
     import sqlalchemy.exc
 
     cause = error.__cause__ if isinstance(error, ConfigError) else error
     return isinstance(cause, sqlalchemy.exc.OperationalError | sqlalchemy.exc.IntegrityError
                       | optuna.exceptions.DuplicatedStudyError)
+
+
+class TrialSeededTPE(optuna.samplers.BaseSampler):
+    """TPE (with a constant liar) whose random draws for a trial come from the sampler
+    seed and the trial's number. Trial numbers are unique in a storage, so workers given
+    the same seed on one study ask distinct trials, and one worker on a new study asks
+    the same trials again; a single seeded TPE would hand every such worker the same
+    draws."""
+
+    def __init__(self, seed: int):
+        self._seed = seed
+        self._per_trial: dict[int, optuna.samplers.TPESampler] = {}
+
+    def _for(self, trial) -> optuna.samplers.TPESampler:
+        if trial.number not in self._per_trial:
+            seed = np.random.SeedSequence([self._seed, trial.number]).generate_state(1)[0]
+            self._per_trial[trial.number] = optuna.samplers.TPESampler(
+                seed=int(seed), constant_liar=True)
+        return self._per_trial[trial.number]
+
+    def infer_relative_search_space(self, study, trial) -> dict:
+        return self._for(trial).infer_relative_search_space(study, trial)
+
+    def sample_relative(self, study, trial, search_space) -> dict:
+        return self._for(trial).sample_relative(study, trial, search_space)
+
+    def sample_independent(self, study, trial, param_name, param_distribution):
+        return self._for(trial).sample_independent(study, trial, param_name,
+                                                    param_distribution)
+
+    def after_trial(self, study, trial, state, values) -> None:
+        self._per_trial.pop(trial.number, None)
 
 
 def open_study(name: str, storage_url: str, base: TrainConfig, space: str, pruning: bool,
@@ -80,9 +112,8 @@ def open_study(name: str, storage_url: str, base: TrainConfig, space: str, pruni
     new storage: a creation that another one won is tried again (`OPEN_ATTEMPTS`)."""
     import random
 
-    import optuna
-
-    sampler = optuna.samplers.TPESampler(seed=sampler_seed, constant_liar=True)
+    sampler = (optuna.samplers.TPESampler(constant_liar=True) if sampler_seed is None
+               else TrialSeededTPE(sampler_seed))
     pruner = (optuna.pruners.MedianPruner(n_startup_trials=5,
                                              n_warmup_steps=base.steps // 4)
               if pruning else optuna.pruners.NopPruner())

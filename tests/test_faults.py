@@ -524,6 +524,29 @@ def test_two_sweep_workers_create_one_new_storage_at_once(tmp_path):
         assert optuna.study.get_all_study_names(open_storage(storage)) == ["s"]
 
 
+def first_asked(storage: str, seed: int) -> dict:
+    """The values one worker's first trial would train: a study opened on `storage`
+    with sampler seed `seed`, one trial asked and suggested from the paper's space."""
+    from pcljax import studies, sweep
+    from pcljax.config_files import resolve
+
+    base = resolve(overrides=["steps=800"])
+    study = studies.open_study("s", storage, base, "paper", True, sampler_seed=seed)
+    trial = study.ask()
+    return {p.name: p.suggest(trial) for p in sweep.search_space(base, "paper")}
+
+
+def test_two_sweep_workers_with_one_sampler_seed_ask_distinct_trials(tmp_path):
+    """Workers started with the same --sampler-seed on one study drew the same trials
+    (one seeded TPE each), training every trial twice; now each trial's draws come from
+    the seed and its trial number, so a lone worker on a new study still repeats itself."""
+    shared = f"sqlite:///{tmp_path / 'shared.db'}"
+    first, second = first_asked(shared, 0), first_asked(shared, 0)
+    assert first != second
+    assert first_asked(f"sqlite:///{tmp_path / 'fresh.db'}", 0) == first
+    assert first_asked(f"sqlite:///{tmp_path / 'other-seed.db'}", 1) != first
+
+
 def test_overwrite_replaces_only_a_run_folder(runner, tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
