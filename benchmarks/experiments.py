@@ -25,8 +25,9 @@ Settings:
             trained as the authors' public code trains them (their motor / maze wrapper,
             SB3 SAC with gSDE, no HER, their evaluator; README "The authors' setting")
 
-MEGA's point maze (`toy_maze-*`, not in the paper) has no authors' setting; "paper" runs
-its packaged configs as they are.
+The far-goal tasks (MEGA's point maze `toy_maze-*` and the MJX large maze `large_far-*`,
+not in the paper) have no authors' setting; "paper" runs their packaged configs as they
+are.
 
 `report` pools OUT/<setting>/<name> with OUT/<setting>-<anything>/<name>: further seeds
 of an experiment trained later (`run --first-seed`) count as its own.
@@ -80,9 +81,15 @@ EXPERIMENTS = {
     "toy_maze-mega": "Toy maze",
     "toy_maze-omega": "Toy maze",
     "toy_maze-vds": "Toy maze",
+    # the same question on the MJX large maze: one start corner, the far corner desired
+    "large_far-uniform": "Large maze, far goal",
+    "large_far-mega": "Large maze, far goal",
+    "large_far-pcl": "Large maze, far goal",
 }
+#: the tasks whose desired goals are far from the start (not in the paper)
+FAR_GOAL_TASKS = ("toy_maze-", "large_far-")
 #: the experiments with an authors' setting (a packaged `<name>-authors` config)
-AUTHORS = tuple(name for name in EXPERIMENTS if not name.startswith("toy_maze-"))
+AUTHORS = tuple(name for name in EXPERIMENTS if not name.startswith(FAR_GOAL_TASKS))
 SETTINGS = ("paper", "defaults", "authors")
 #: fields a "defaults" experiment keeps from its packaged config (dotted names)
 DEFINING = ("env", "env_options", "curriculum", "steps", "pcl.strategy",
@@ -104,7 +111,7 @@ PAPER = {
     **{name: "not in the paper" for name in ("dc_motor-mega", "dc_motor-vds",
                                               "square21-mega", "square21-vds")},
     **{name: "not in the paper (MEGA's paper: MEGA and OMEGA far ahead of HER on the "
-             "desired goals)" for name in EXPERIMENTS if name.startswith("toy_maze-")},
+             "desired goals)" for name in EXPERIMENTS if name.startswith(FAR_GOAL_TASKS)},
 }
 #: env steps after which the stability table measures the evaluations' noise (the
 #: DC motor's training success has levelled off by then under our defaults)

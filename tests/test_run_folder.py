@@ -314,7 +314,8 @@ def test_tensorboard_events_beside_the_metrics(finished_run):
 def test_packaged_configs_resolve_and_print_back(runner, name, tmp_path):
     config = resolve(name)
     # the paper's run length and seeds; the toy maze's are mrl's
-    expected = (2_500_000, 5) if name.startswith("toy_maze-") else (150_000, 3)
+    expected = {"toy_maze": (2_500_000, 5), "large_far": (1_000_000, 3)}.get(
+        name.split("-")[0], (150_000, 3))
     assert (config.steps, config.seeds) == expected
     shown = runner.invoke(app, ["config", "show", "--config", name])
     assert shown.exit_code == 0, shown.output
