@@ -50,10 +50,16 @@ class Program:
 
     def __init__(self, trainer: Trainer, donate: bool = False):
         self.trainer = trainer
-        self.init = jax.jit(trainer.init)
+        self._init = jax.jit(trainer.init)
         self._chunk = jax.jit(trainer.chunk, static_argnums=(2, 3),
                               donate_argnums=0 if donate else ())
         self._compiled: dict[tuple, Callable] = {}
+
+    def init(self, keys: jax.Array, hp: dict) -> TrainState:
+        """The first state of runs with these keys, laid out as a chunk's output is (on
+        several devices, split over the run axis: left to XLA, the leaves that do not
+        depend on the keys come out replicated, and the second chunk compiled again)."""
+        return shard_runs(self._init(keys, hp), int(keys.shape[0]))
 
     def compiled(self, state: TrainState, hp: dict, iterations: int,
                  evaluate: bool = True) -> Callable[[TrainState, dict], tuple]:

@@ -54,6 +54,38 @@ def test_two_devices_match_one(learning_overrides):
     assert all(len(set(coverage[:, run])) >= 2 for run in range(2)), coverage
 
 
+CHUNKS_SCRIPT = """
+import json, sys
+from pcljax import loop, runner
+from pcljax.config_files import resolve
+compiles = []
+class Recording(loop.Program):
+    def compiled(self, state, hp, iterations, evaluate=True):
+        known = len(self._compiled)
+        chunk = super().compiled(state, hp, iterations, evaluate)
+        compiles.extend([iterations] * (len(self._compiled) - known))
+        return chunk
+runner.Program = Recording
+config = resolve(overrides=json.loads(sys.argv[1]), steps=1200, seeds=2)
+records = runner.run(config, sys.argv[2], progress=False)
+print(json.dumps({"compiles": compiles, "steps": [r["step"] for r in records]}))
+"""
+
+
+def test_a_run_on_two_devices_compiles_its_chunk_once(tiny_overrides, tmp_path):
+    """Three equal chunks of a run split over 2 devices use one compiled program: the
+    first state came out of `init` with the leaves that do not depend on the keys
+    replicated, the chunks' outputs split, so the second chunk compiled again (20-60 s
+    of every multi-device run)."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", CHUNKS_SCRIPT, json.dumps(tiny_overrides),
+                          str(tmp_path / "run")], env=env, capture_output=True, text=True,
+                         check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["steps"] == [400, 800, 1200]
+    assert len(result["compiles"]) == 1, result
+
+
 SWEEP_SCRIPT = """
 import json, sys
 import jax, optuna
