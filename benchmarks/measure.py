@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pcljax.agent import update_many
 from pcljax.boundary import agent_view
 from pcljax.config_files import resolve
 from pcljax.loop import ChunkResult, Program, drive
@@ -151,7 +152,11 @@ def component_costs(env: str, config_name: str, peak_gflops: float, fused: int =
                  "terminal": jnp.zeros(B)}
 
     def agent_update(state, key):
-        return agent.update(state, agent_batch, key, hp[config.agent])[0]
+        """One update as the loop makes it (its learning-rate schedule and the actor's
+        moving average included)."""
+        batches = jax.tree.map(lambda v: v[None], agent_batch)
+        return update_many(agent, state, batches, key, hp[config.agent],
+                           trainer.updates.learning_rate)[0]
 
     def act(params, key):
         x = jnp.concatenate([run.env_state.obs, run.env_state.info["goal"]], axis=-1)

@@ -15,6 +15,17 @@ def test_the_components_time_megas_omega_call_beside_its_own_calls(monkeypatch):
     assert names == ["mega_proposal", "mega_learn", "mega_omega"]
 
 
+def test_the_components_time_the_agent_update_the_loop_makes(monkeypatch):
+    """The agent's update row under the defaults (an actor average kept, a schedule):
+    the bare `agent.update` dropped the average from the carried state, and the timed
+    scan refused it."""
+    monkeypatch.setitem(measure.SAC_SETTINGS, "tiny", ([8], 16, 2))
+    rows = measure.component_costs("dc_motor", "tiny", peak_gflops=100.0, fused=2,
+                                   curricula=())
+    assert [row["component"] for row in rows] == ["sac_update", "act"]
+    assert all(row["ms"] > 0 and row["gflop"] > 0 for row in rows)
+
+
 COMPONENTS = [{"component": name, "gflop": gflop} for name, gflop in
               [("sac_update", 2.0), ("act", 0.5), ("mega_proposal", 40.0),
                ("mega_learn", 10.0), ("mega_omega", 300.0)]]
