@@ -11,6 +11,10 @@ each the mean over the group's seeds with its 95% stratified-bootstrap interval.
                 its mean over the evaluations after --after (where recorded)
     training    in-loop training success after --after
 
+`--compare` adds, for every group after the first, P(group > first group) of each
+number (the probability that a run of one beats a run of the other, ties counting half)
+with its 95% interval.
+
 Defaults and options are chosen on the held-out columns only; coverage is reported.
 """
 
@@ -58,8 +62,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--after", type=int, default=80_000)
     parser.add_argument("--reps", type=int, default=stats.REPS)
     parser.add_argument("--markdown", action="store_true")
+    parser.add_argument("--compare", action="store_true",
+                        help="P(group > the first group) of each number")
     args = parser.parse_args(argv)
-    rows = []
+    rows, per_run = [], []
     for run in args.runs:
         io.open_run(run, checkpoints=False)
         for label, curves in groups(run):
@@ -67,6 +73,7 @@ def main(argv: list[str] | None = None) -> None:
                                   curves.get("heldout_success"), curves["train_success_rate"],
                                   args.after)
             seeds = curves["coverage"].shape[1]
+            per_run.append((label, numbers))
             rows.append((label, seeds, {
                 name: stats.aggregate(values, "mean", args.reps) if seeds >= 2 else
                 stats.Estimate(float(values[0]), np.nan, np.nan)
@@ -83,6 +90,19 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{label} ({seeds} seeds)")
             for name, estimate in row.items():
                 print(f"  {name:<20} {estimate}")
+    if args.compare:
+        print_comparisons(per_run, args.reps)
+
+
+def print_comparisons(per_run: list[tuple[str, dict[str, np.ndarray]]], reps: int) -> None:
+    """P(group > the first group) of each number both have, as a markdown table."""
+    (first, base), *others = per_run
+    print(f"\n| P(runs > {first}) | " + " | ".join(base) + " |")
+    print("| --- |" + " --- |" * len(base))
+    for label, numbers in others:
+        print(f"| {label} | " + " | ".join(
+            str(stats.probability_of_improvement(numbers[n], base[n], reps))
+            if n in numbers else "-" for n in base) + " |")
 
 
 if __name__ == "__main__":

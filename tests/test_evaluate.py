@@ -92,3 +92,19 @@ def test_stability_numbers_by_hand():
     np.testing.assert_allclose(numbers["held-out late mean"], [0.6, 0.75])
     with pytest.raises(ValueError, match="fewer than 2"):
         run_numbers(steps, coverage, None, training, after=90_000)
+
+
+def test_stability_comparisons_by_hand(capsys):
+    """P(group > first) per number: a group whose runs all score above the first's
+    gives 1, one tied run for run gives 0.5 (ties count half), one below 0."""
+    from benchmarks.stability import print_comparisons
+
+    first = {"final": np.array([0.2, 0.4, 0.3]), "change": np.array([0.1, 0.1, 0.1])}
+    print_comparisons([("base", first),
+                       ("above", {"final": np.array([0.5, 0.6, 0.7]), "change": first["change"]}),
+                       ("below", {"final": np.array([0.0, 0.1, 0.1])})], reps=200)
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == "| P(runs > base) | final | change |"
+    above, below = (line.split(" | ") for line in lines[2:])
+    assert above[1].startswith("1.000") and above[2].startswith("0.500")
+    assert below[1].startswith("0.000") and below[2] == "- |"
