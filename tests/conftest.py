@@ -1,6 +1,8 @@
 """Shared tiny configurations, so the suite compiles each program once, and a
 persistent compilation cache shared by the tests and their subprocesses: every CLI
-test builds its trainer anew, and identical programs then compile only once."""
+test builds its trainer anew, and identical programs then compile only once. The
+tests' programs compile with XLA's backend at optimisation level 0: they compile far
+more than they run, and compile about twice as fast so."""
 
 import atexit
 import os
@@ -14,6 +16,9 @@ import pytest
 
 from pcljax.config_files import resolve
 
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join(
+        [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]).strip()
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="pcljax-test-xla-cache-")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], True)

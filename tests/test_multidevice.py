@@ -32,8 +32,13 @@ print(json.dumps({"devices": len(leaf.sharding.device_set),
 """
 
 
+def host_devices(count: int) -> str:
+    """XLA_FLAGS that split the CPU into `count` devices, the suite's flags kept."""
+    return f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}"
+
+
 def run(overrides, devices):
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env = dict(os.environ, XLA_FLAGS=host_devices(devices))
     out = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(overrides)], env=env,
                          capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -77,7 +82,7 @@ def test_a_run_on_two_devices_compiles_its_chunk_once(tiny_overrides, tmp_path):
     first state came out of `init` with the leaves that do not depend on the keys
     replicated, the chunks' outputs split, so the second chunk compiled again (20-60 s
     of every multi-device run)."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=host_devices(2))
     out = subprocess.run([sys.executable, "-c", CHUNKS_SCRIPT, json.dumps(tiny_overrides),
                           str(tmp_path / "run")], env=env, capture_output=True, text=True,
                          check=True)
@@ -111,7 +116,7 @@ print(json.dumps({"devices": devices,
 def test_a_sweep_batch_is_split_over_the_devices(learning_overrides):
     """2 trials x 1 seed of 2k steps of the learning run on 2 devices: one run per
     device, the single-device coverage."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=host_devices(2))
     result = subprocess.run([sys.executable, "-c", SWEEP_SCRIPT, json.dumps(learning_overrides)],
                             env=env, capture_output=True, text=True, check=True)
     two = json.loads(result.stdout.strip().splitlines()[-1])
