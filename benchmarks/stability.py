@@ -11,9 +11,10 @@ each the mean over the group's seeds with its 95% stratified-bootstrap interval.
                 its mean over the evaluations after --after (where recorded)
     training    in-loop training success after --after
 
-`--compare` adds, for every group after the first, P(group > first group) of each
+`--compare [LABEL]` adds, for every other group, P(group > the baseline group) of each
 number (the probability that a run of one beats a run of the other, ties counting half)
-with its 95% interval.
+with its 95% interval; the baseline is the first group whose label contains LABEL
+(default: the first group).
 
 Defaults and options are chosen on the held-out columns only; coverage is reported.
 """
@@ -62,8 +63,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--after", type=int, default=80_000)
     parser.add_argument("--reps", type=int, default=stats.REPS)
     parser.add_argument("--markdown", action="store_true")
-    parser.add_argument("--compare", action="store_true",
-                        help="P(group > the first group) of each number")
+    parser.add_argument("--compare", nargs="?", const="", metavar="LABEL",
+                        help="P(group > the baseline group: the first whose label "
+                             "contains LABEL) of each number")
     args = parser.parse_args(argv)
     rows, per_run = [], []
     for run in args.runs:
@@ -90,7 +92,11 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{label} ({seeds} seeds)")
             for name, estimate in row.items():
                 print(f"  {name:<20} {estimate}")
-    if args.compare:
+    if args.compare is not None:
+        matching = [i for i, (label, _) in enumerate(per_run) if args.compare in label]
+        if not matching:
+            parser.error(f"no group's label contains {args.compare!r}")
+        per_run.insert(0, per_run.pop(matching[0]))
         print_comparisons(per_run, args.reps)
 
 
