@@ -82,9 +82,9 @@ EXPERIMENTS = {
     "toy_maze-omega": "Toy maze",
     "toy_maze-vds": "Toy maze",
     # the same question on the MJX large maze: one start corner, the far corner desired
-    "large_far-uniform": "Large maze, far goal",
-    "large_far-mega": "Large maze, far goal",
-    "large_far-pcl": "Large maze, far goal",
+    "large_far-uniform": "Large far-goal maze",
+    "large_far-mega": "Large far-goal maze",
+    "large_far-pcl": "Large far-goal maze",
 }
 #: the tasks whose desired goals are far from the start (not in the paper)
 FAR_GOAL_TASKS = ("toy_maze-", "large_far-")
@@ -287,10 +287,16 @@ def summarise(experiment: Pooled) -> dict:
             "device": ", ".join(d for d in devices if d) or None}
 
 
+def is_uniform(name: str) -> bool:
+    """Whether experiment `name` is its task's uniform baseline (`<task>-uniform`; not
+    `toy_maze-pcl-uniform`, PCL with uniform selection)."""
+    return name.split("-", 1)[1] == "uniform"
+
+
 def uniform_of(name: str) -> str:
     """The uniform-curriculum experiment of `name`'s task group."""
     return next(n for n, group in EXPERIMENTS.items()
-                if group == EXPERIMENTS[name] and n.endswith("-uniform"))
+                if group == EXPERIMENTS[name] and is_uniform(n))
 
 
 def common_span(*experiments: Pooled) -> tuple[int, list[np.ndarray]]:
@@ -372,7 +378,7 @@ def statistics_tables(experiments: dict[str, Pooled], reps: int) -> list[str]:
             f"{PAPER[name]} | {summary.area_mean} | {summary.area_iqm} | {reach} "
             f"({median_step(summary)}) |")
     pairs = [(name, uniform_of(name)) for name in experiments
-             if not name.endswith("-uniform") and uniform_of(name) in experiments]
+             if not is_uniform(name) and uniform_of(name) in experiments]
     if pairs:
         lines += ["", "| task | experiment | vs | up to step | P(experiment > uniform) "
                   "[95% CI]: final coverage | mean coverage over all evaluations |",
@@ -380,7 +386,7 @@ def statistics_tables(experiments: dict[str, Pooled], reps: int) -> list[str]:
         lines += [compare.row(name, baseline) for name, baseline in pairs]
     rivals = [(pcl, other) for pcl in experiments if is_pcl(pcl) for other in experiments
               if EXPERIMENTS[other] == EXPERIMENTS[pcl] and not is_pcl(other)
-              and not other.endswith("-uniform")]
+              and not is_uniform(other)]
     if rivals:
         lines += ["", "| task | PCL experiment | vs | up to step | P(PCL > other curriculum) "
                   "[95% CI]: final coverage | mean coverage over all evaluations |",

@@ -3,6 +3,7 @@ each `--vary` variant of one), the numbers a comparison of curricula needs to be
 each the mean over the group's seeds with its 95% stratified-bootstrap interval.
 
     python -m benchmarks.stability RUN [RUN ...] [--after 80000] [--markdown]
+        [--compare [--baseline LABEL]]
 
     change      mean |coverage difference| between consecutive evaluations after --after
     best-final  each run's best evaluation minus its final one
@@ -11,9 +12,10 @@ each the mean over the group's seeds with its 95% stratified-bootstrap interval.
                 its mean over the evaluations after --after (where recorded)
     training    in-loop training success after --after
 
-`--compare [LABEL]` adds, for every other group, P(group > the baseline group) of each
-number (the probability that a run of one beats a run of the other, ties counting half)
-with its 95% interval; the baseline is the first group whose label contains LABEL
+`--compare` adds, for every other group, P(group > the baseline group) of each number
+(the probability that a run of one scores above a run of the other, ties counting half)
+with its 95% interval; for change and best-final lower is better, so there P > 0.5
+means worse. The baseline is the group whose label contains `--baseline LABEL`
 (default: the first group).
 
 Defaults and options are chosen on the held-out columns only; coverage is reported.
@@ -63,23 +65,34 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--after", type=int, default=80_000)
     parser.add_argument("--reps", type=int, default=stats.REPS)
     parser.add_argument("--markdown", action="store_true")
-    parser.add_argument("--compare", nargs="?", const="", metavar="LABEL",
-                        help="P(group > the baseline group: the first whose label "
-                             "contains LABEL) of each number")
+    parser.add_argument("--compare", action="store_true",
+                        help="P(group > the baseline group) of each number")
+    parser.add_argument("--baseline", default="", metavar="LABEL",
+                        help="the baseline of --compare: the group whose label contains "
+                             "LABEL (default: the first)")
     args = parser.parse_args(argv)
-    rows, per_run = [], []
+    labelled = []
     for run in args.runs:
         io.open_run(run, checkpoints=False)
-        for label, curves in groups(run):
-            numbers = run_numbers(curves["steps"], curves["coverage"],
-                                  curves.get("heldout_success"), curves["train_success_rate"],
-                                  args.after)
-            seeds = curves["coverage"].shape[1]
-            per_run.append((label, numbers))
-            rows.append((label, seeds, {
-                name: stats.aggregate(values, "mean", args.reps) if seeds >= 2 else
-                stats.Estimate(float(values[0]), np.nan, np.nan)
-                for name, values in numbers.items()}))
+        labelled += groups(run)
+    baseline = 0
+    if args.compare and args.baseline:
+        matching = [i for i, (label, _) in enumerate(labelled) if args.baseline in label]
+        if len(matching) != 1:
+            parser.error(f"--baseline {args.baseline!r} matches {len(matching)} groups; "
+                         "give a part of exactly one label")
+        baseline = matching[0]
+    rows, per_run = [], []
+    for label, curves in labelled:
+        numbers = run_numbers(curves["steps"], curves["coverage"],
+                              curves.get("heldout_success"), curves["train_success_rate"],
+                              args.after)
+        seeds = curves["coverage"].shape[1]
+        per_run.append((label, numbers))
+        rows.append((label, seeds, {
+            name: stats.aggregate(values, "mean", args.reps) if seeds >= 2 else
+            stats.Estimate(float(values[0]), np.nan, np.nan)
+            for name, values in numbers.items()}))
     names = list(dict.fromkeys(name for _, _, row in rows for name in row))
     if args.markdown:
         print("| runs | seeds | " + " | ".join(names) + " |")
@@ -92,11 +105,8 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{label} ({seeds} seeds)")
             for name, estimate in row.items():
                 print(f"  {name:<20} {estimate}")
-    if args.compare is not None:
-        matching = [i for i, (label, _) in enumerate(per_run) if args.compare in label]
-        if not matching:
-            parser.error(f"no group's label contains {args.compare!r}")
-        per_run.insert(0, per_run.pop(matching[0]))
+    if args.compare:
+        per_run.insert(0, per_run.pop(baseline))
         print_comparisons(per_run, args.reps)
 
 
@@ -108,7 +118,8 @@ def print_comparisons(per_run: list[tuple[str, dict[str, np.ndarray]]], reps: in
     for label, numbers in others:
         print(f"| {label} | " + " | ".join(
             str(stats.probability_of_improvement(numbers[n], base[n], reps))
-            if n in numbers else "-" for n in base) + " |")
+            if n in numbers and min(len(numbers[n]), len(base[n])) >= 2 else "-"
+            for n in base) + " |")
 
 
 if __name__ == "__main__":

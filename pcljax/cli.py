@@ -202,7 +202,9 @@ def sweep(
              "trial of a batch shares one compiled program).")] = "paper",
     prune: Annotated[bool, typer.Option(
         help="Stop trials below the median coverage of finished ones.")] = True,
-    sampler_seed: Annotated[int | None, typer.Option(help="Seed of the TPE sampler.")] = None,
+    sampler_seed: Annotated[int | None, typer.Option(
+        min=0, help="Seed of the TPE sampler (each trial draws from it and its number).")
+    ] = None,
     stale_after: Annotated[float, typer.Option(
         help="Seconds without a heartbeat after which a running trial counts as "
              "abandoned (its worker died) and is queued again; heartbeats come every "

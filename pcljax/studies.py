@@ -73,10 +73,10 @@ def _created_meanwhile(error: BaseException) -> bool:
 
 class TrialSeededTPE(optuna.samplers.BaseSampler):
     """TPE (with a constant liar) whose random draws for a trial come from the sampler
-    seed and the trial's number. Trial numbers are unique in a storage, so workers given
-    the same seed on one study ask distinct trials, and one worker on a new study asks
-    the same trials again; a single seeded TPE would hand every such worker the same
-    draws."""
+    seed and the trial's number. Trial numbers are unique within a study (the storage
+    hands them out), so workers given the same seed on one study ask distinct trials, and
+    one worker on a new study asks the same trials again; a single seeded TPE would hand
+    every such worker the same draws."""
 
     def __init__(self, seed: int):
         self._seed = seed
@@ -100,7 +100,9 @@ class TrialSeededTPE(optuna.samplers.BaseSampler):
                                                     param_distribution)
 
     def after_trial(self, study, trial, state, values) -> None:
-        self._per_trial.pop(trial.number, None)
+        sampler = self._per_trial.pop(trial.number, None)
+        if sampler is not None:
+            sampler.after_trial(study, trial, state, values)
 
 
 def open_study(name: str, storage_url: str, base: TrainConfig, space: str, pruning: bool,

@@ -153,6 +153,15 @@ def test_report_compares_every_curriculum_with_uniform_and_pcl_with_the_others(t
     assert "| 0.300 [" in row and "| 10k / - (never) |" in row
 
 
+def test_pcl_with_uniform_selection_is_compared_with_its_tasks_uniform_baseline():
+    """`toy_maze-pcl-uniform` (PCL, uniform selection) ends in "-uniform" but is no
+    baseline: it was left out of P(X > uniform) and of PCL's comparisons."""
+    assert experiments.uniform_of("toy_maze-pcl-uniform") == "toy_maze-uniform"
+    assert not experiments.is_uniform("toy_maze-pcl-uniform")
+    assert all(experiments.is_uniform(experiments.uniform_of(name))
+               for name in experiments.EXPERIMENTS)
+
+
 def test_pooling_refuses_a_seed_twice_and_other_configs(tmp_path):
     a = fake_run(tmp_path / "a", [0, 1], [[0.1, 0.2]])
     with pytest.raises(ValueError, match="trained twice"):
