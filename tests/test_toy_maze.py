@@ -201,3 +201,20 @@ def test_the_task_figure_draws_walls_starts_and_desired_goals(tmp_path):
     written = plots.plot_task(env, tmp_path / "task", samples=20)
     assert [p.suffix for p in written] == [".png", ".pdf"]
     assert all(p.stat().st_size > 0 for p in written)
+
+
+def test_path_distances_follow_the_open_edges(tmp_path):
+    """The frontier measure's cell distances, counted by hand on the U-maze's drawing
+    (its goal cell 6 moves round the two walled-off cells); every cell of square_large,
+    a spanning tree, is reachable; a frontier read from a metrics record uses them."""
+    from benchmarks.toy_frontier import frontier, path_distances
+
+    umaze = path_distances("umaze_2")
+    assert umaze[0, 0] == 0 and umaze[2, 0] == 2 and umaze[2, 2] == 4 and umaze[0, 2] == 6
+    assert umaze[0, 1] == -1  # not part of the maze
+    large = path_distances("square_large")
+    assert (large >= 0).all()
+    (tmp_path / "metrics.jsonl").write_text(
+        '{"step": 10000, "chosen_goals": [[[0.1, 0.2], [0.0, 2.1]], [[9.0, 9.2]]]}\n')
+    [(step, per_run)] = frontier(str(tmp_path), umaze)
+    assert step == 10000 and per_run[0] == pytest.approx(np.percentile([0, 6], 90))

@@ -1,0 +1,78 @@
+"""How far along the toy maze a curriculum's behaviour goals reach, by training step.
+
+A goal's distance is the length, in cells, of the maze's path from the start cell to
+the goal's cell (breadth-first over the open edges of the layout); the far cell (9, 9)
+of `square_large` lies 22 cells from the origin. Per run and evaluation record, the
+90th percentile of the distances of the goals its episodes pursued (`chosen_goals` of
+`metrics.jsonl`) says where the curriculum's frontier is:
+
+    python -m benchmarks.toy_frontier RUN_FOLDER [RUN_FOLDER ...] [--every 25]
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import deque
+
+import numpy as np
+
+from envs.toy_maze import LAYOUTS, parse_layout
+from pcljax import io
+
+
+def path_distances(layout: str) -> np.ndarray:
+    """[W, H] path length in cells from the layout's first start cell (-1: unreachable)."""
+    walls = parse_layout(LAYOUTS[layout])
+    width, height = walls.free.shape
+    distance = -np.ones((width, height), int)
+    start = tuple(int(c) for c in walls.starts[0])
+    distance[start] = 0
+    queue = deque([start])
+    while queue:
+        x, y = queue.popleft()
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            nx, ny = x + dx, y + dy
+            if not (0 <= nx < width and 0 <= ny < height) or distance[nx, ny] >= 0:
+                continue
+            wall = walls.vertical[max(x, nx), y] if dx else walls.horizontal[x, max(y, ny)]
+            if not wall:
+                distance[nx, ny] = distance[x, y] + 1
+                queue.append((nx, ny))
+    return distance
+
+
+def frontier(run: str, distance: np.ndarray, quantile: float = 90.0
+             ) -> list[tuple[int, list[float]]]:
+    """(step, per run the `quantile` percentile of its chosen goals' path distances)."""
+    width, height = distance.shape
+    rows = []
+    for record in io.read_metrics(run):
+        per_run = []
+        for goals in record["chosen_goals"]:
+            cells = np.round(np.asarray(goals, float).reshape(-1, 2)).astype(int)
+            cells = np.clip(cells, 0, [width - 1, height - 1])
+            per_run.append(float(np.percentile(distance[cells[:, 0], cells[:, 1]], quantile))
+                           if len(cells) else float("nan"))
+        rows.append((record["step"], per_run))
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="run folders of toy-maze trainings")
+    parser.add_argument("--layout", default="square_large", choices=sorted(LAYOUTS))
+    parser.add_argument("--every", type=int, default=25, help="print every N-th record")
+    args = parser.parse_args()
+    if args.every < 1:
+        parser.error(f"--every must be >= 1, got {args.every}")
+    distance = path_distances(args.layout)
+    print(f"the farthest cell lies {distance.max()} cells from the start")
+    for run in args.runs:
+        rows = frontier(run, distance)
+        print(run)
+        for step, per_run in rows[::args.every] + rows[-1:]:
+            print(f"  {step:>8}  {' '.join(f'{d:4.0f}' for d in per_run)}")
+
+
+if __name__ == "__main__":
+    main()
