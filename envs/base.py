@@ -16,7 +16,11 @@ The goal lives in `state.info["goal"]`, never inside `state.obs`: an agent sees
 Rewards (`reward`): "hold" pays `sparse_reward` on the step that completes the success
 hold (the default); "per_step" pays it on every step within tolerance (the paper's eq. 2);
 "dense" is the task's own shaped reward (where it defines one, `dense_reward`). The
-episode ends on success under every reward.
+episode ends on success under every reward, unless `end_at_success` is off: then it
+runs on to its time limit and counts as a success from its first success on (mrl's
+`--first_visit_succ`, which MEGA's point-maze runs use, so that the agent can explore
+beyond a goal it reached); each step's `success` flag (the terminal the replay stores)
+still says whether that step is at the goal.
 """
 
 from __future__ import annotations
@@ -54,7 +58,9 @@ class GoalEnv(Env, abc.ABC):
     `state.info` holds: `goal` [goal_size], `steps` (int32, steps taken this episode),
     `hold` (int32, consecutive steps within tolerance; 0 at reset, so the hold is
     counted in steps taken), `success` and `truncation`
-    (float32 0/1 flags of the step that produced the state).
+    (float32 0/1 flags of the step that produced the state); with `end_at_success` off
+    also `reached` (float32, 1 from the episode's first success on) and `goal_steps`
+    (int32, the episode's steps at a success so far).
     """
 
     #: reward modes every task has; a task with a `dense_reward` adds "dense"
@@ -70,10 +76,12 @@ class GoalEnv(Env, abc.ABC):
         success_hold: int = 1,
         reward: str = "hold",
         sparse_reward: float = 1.0,
+        end_at_success: bool = True,
     ):
         """`success_hold`: consecutive within-tolerance steps that count as success (1:
         reach once); `reward`: see the module docstring; `sparse_reward`: what the
-        "hold" and "per_step" rewards pay."""
+        "hold" and "per_step" rewards pay; `end_at_success`: whether an episode ends at
+        its first success (else it runs to `episode_length`)."""
         goal_low = np.asarray(goal_low, np.float32)
         goal_high = np.asarray(goal_high, np.float32)
         if goal_low.shape != goal_high.shape or goal_low.ndim != 1:
@@ -96,6 +104,8 @@ class GoalEnv(Env, abc.ABC):
             raise ValueError(f"sparse_reward must be a finite number > 0, got {sparse_reward}")
         if eval_attempts < 1:
             raise ValueError(f"eval_attempts must be >= 1, got {eval_attempts}")
+        if not isinstance(end_at_success, bool):
+            raise ValueError(f"end_at_success must be true or false, got {end_at_success!r}")
         self.goal_low = goal_low
         self.goal_high = goal_high
         self.success_tolerance = float(success_tolerance)
@@ -104,6 +114,7 @@ class GoalEnv(Env, abc.ABC):
         self.success_hold = int(success_hold)
         self.reward_type = reward
         self.sparse_reward = float(sparse_reward)
+        self.end_at_success = end_at_success
 
     # ----------------------------------------------------------------- physics hooks
     @abc.abstractmethod
@@ -235,11 +246,23 @@ class GoalEnv(Env, abc.ABC):
             "success": zero,
             "truncation": zero,
         }
+        if not self.end_at_success:
+            info.update(reached=zero, goal_steps=jnp.zeros((), jnp.int32))
         return State(pipeline_state, obs, zero, zero, {}, info)
 
+    def episode_success(self, info: dict) -> jax.Array:
+        """The outcome of the episode of `info` (a state's) so far: 1 where it has
+        succeeded (its last step's success when episodes end at success)."""
+        return info["success"] if self.end_at_success else info["reached"]
+
+    def goal_steps(self, info: dict) -> jax.Array:
+        """The steps of the episode of `info` spent at a success so far (0 when episodes
+        end at success: none is taken after one)."""
+        return info.get("goal_steps", jnp.zeros_like(info["steps"]))
+
     def step(self, state: State, action: jax.Array) -> State:
-        """One step: physics, then the reward, terminate on success, truncate at
-        `episode_length`."""
+        """One step: physics, then the reward, terminate on success (with
+        `end_at_success`), truncate at `episode_length`."""
         steps = state.info["steps"] + 1
         pipeline_state, obs = self._physics_step(state.pipeline_state, action, steps)
         goal = state.info["goal"]
@@ -247,10 +270,16 @@ class GoalEnv(Env, abc.ABC):
         hold = jnp.where(within, state.info["hold"] + 1, 0)
         success = (hold >= self.success_hold).astype(jnp.float32)
         reward = self.reward(state.obs, obs, goal, within, success)
-        truncation = jnp.where(success > 0, 0.0, (steps >= self.episode_length).astype(jnp.float32))
-        done = jnp.maximum(success, truncation)
-        info = {**state.info, "steps": steps, "hold": hold, "success": success,
-                "truncation": truncation}
+        time_up = (steps >= self.episode_length).astype(jnp.float32)
+        info = {**state.info, "steps": steps, "hold": hold, "success": success}
+        if self.end_at_success:
+            truncation = jnp.where(success > 0, 0.0, time_up)
+            done = jnp.maximum(success, truncation)
+        else:
+            truncation = done = time_up
+            info.update(reached=jnp.maximum(state.info["reached"], success),
+                        goal_steps=state.info["goal_steps"] + (success > 0))
+        info["truncation"] = truncation
         return state.replace(
             pipeline_state=pipeline_state, obs=obs, reward=reward, done=done, info=info
         )

@@ -147,6 +147,7 @@ class DCMotor(GoalEnv):
         success_hold: int = 10,
         reward: str = "hold",
         sparse_reward: float = 1.0,
+        end_at_success: bool = True,
     ):
         """`dynamics`: "exact" (zero-order hold) or "gym_dcmotor" (the authors' package
         step, see the module docstring); `reward`: "hold", "per_step" or "dense" (the
@@ -166,6 +167,7 @@ class DCMotor(GoalEnv):
             success_hold=success_hold,
             reward=reward,
             sparse_reward=sparse_reward,
+            end_at_success=end_at_success,
         )
         self.dynamics = dynamics
         self.observe_current = bool(observe_current)

@@ -181,6 +181,7 @@ class PointMaze(GoalEnv):
         max_geom_pairs: int | None = 4,
         reward: str = "hold",
         sparse_reward: float = 1.0,
+        end_at_success: bool = True,
         time_feature: str = "fraction",
         goal_noise: float = 0.0,
         goal_clearance: str = "start_cell",
@@ -256,6 +257,7 @@ class PointMaze(GoalEnv):
             eval_attempts=eval_attempts,
             reward=reward,
             sparse_reward=sparse_reward,
+            end_at_success=end_at_success,
         )
         free = np.zeros((self.rows, self.cols), bool)
         free[tuple(cells.free.T)] = True

@@ -28,8 +28,9 @@ goal is uniform in the desired cell (the far cell (9, 9) of `square_large`) at l
 0.175 from its walls (mrl's `sample_goal(min_wall_dist=0.025 + 0.15)`; open sides need
 no clearance), each drawn by
 mrl's rejection rule: a point is kept if a move of the clearance towards its nearest
-corner meets no wall. The base class ends an episode at success, as mrl's evaluation
-episodes end and as `--first_visit_succ` treats training episodes.
+corner meets no wall. The base class ends an episode at success unless the option
+`end_at_success` is off; mrl's MEGA runs (`--first_visit_succ`) count a training
+episode a success at its first visit and run it on to its 50 steps.
 
 Goals: the goal space is the free cells (each uniform inside its bounds; for a full
 grid such as `square_large`, the whole box), what a curriculum proposes from; the
@@ -239,6 +240,7 @@ class ToyMaze(GoalEnv):
         eval_attempts: int = 4,
         reward: str = "hold",
         sparse_reward: float = 1.0,
+        end_at_success: bool = True,
     ):
         if isinstance(layout, str):
             if layout not in LAYOUTS:
@@ -274,6 +276,7 @@ class ToyMaze(GoalEnv):
             eval_attempts=eval_attempts,
             reward=reward,
             sparse_reward=sparse_reward,
+            end_at_success=end_at_success,
         )
         self.drawing = drawing
         self.cells = walls

@@ -104,6 +104,14 @@ def averages_actor(config: TrainConfig) -> bool:
     return any(agent_config(c).actor_ema_rate < 1 for _, c in variants(config))
 
 
+def acts_randomly(config: TrainConfig) -> bool:
+    """Whether the runs of `config` may replace policy actions by random ones after the
+    warm-up: where any run's `random_action_prob` or `go_explore_prob` is above 0 (the
+    others' programs then draw the coins too, never taking one)."""
+    return any(agent_config(c).random_action_prob > 0 or agent_config(c).go_explore_prob > 0
+               for _, c in variants(config))
+
+
 def init_state(agent: Agent, key: jax.Array, hp: dict, average_actor: bool) -> Any:
     """A fresh agent state (`Agent.init`) and, with `average_actor`, the actor's
     average, starting at the actor."""

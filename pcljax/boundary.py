@@ -84,7 +84,7 @@ def episode_boundaries(env: GoalEnv, agent: Agent, curriculum: Curriculum, runs:
     run): the outcomes of finished episodes recorded, those envs reset with new goals.
     Returns the runs and the episode records (masked by "done")."""
     done = runs.env_state.done > 0  # [K, E]
-    success = runs.env_state.info["success"] > 0
+    success = env.episode_success(runs.env_state.info) > 0
     K, E = done.shape
     cur = jax.vmap(lambda *args: record_outcomes(curriculum, *args))(
         runs.curriculum, success, done, hp)

@@ -74,6 +74,20 @@ class AgentConfig:
     """
     actor_layer_norm: bool = False
     """The same in the actor's hidden blocks."""
+    random_action_prob: float = traced(0.0)
+    """Probability, per training step after the warm-up, of a uniform random action in
+    place of the behaviour policy's, in [0, 1].
+
+    Source: mrl's `eexplore` (0.1 in its `protoge_config`, MEGA's point-maze runs).
+    """
+    go_explore_prob: float = traced(0.0)
+    """Added to `random_action_prob` for every step the episode has spent at a success
+    so far (the sum capped at 1), >= 0.
+
+    With the env's `end_at_success` off, the agent explores beyond a goal it reached
+    (Go-Explore; mrl's `go_eexplore`, 0.1 in MEGA's runs). With episodes that end at
+    success it never acts.
+    """
 
     def check(self, name: str, capacity: int) -> None:
         """Refuse values that cannot run (`name`: the section; `capacity`: the replay's);
@@ -103,6 +117,10 @@ class AgentConfig:
                 "of learning_rate it decays to")
         require(self.lr_floor is None or 0 <= self.lr_floor <= 1,
                 f"{name}.lr_floor must be in [0, 1], got {self.lr_floor}")
+        require(0 <= self.random_action_prob <= 1,
+                f"{name}.random_action_prob must be in [0, 1], got {self.random_action_prob}")
+        require(self.go_explore_prob >= 0,
+                f"{name}.go_explore_prob must be >= 0, got {self.go_explore_prob}")
         require(self.batch_size <= capacity,
                 f"{name}.batch_size ({self.batch_size}) is larger than replay.capacity "
                 f"({capacity})")

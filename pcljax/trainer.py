@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 import envs
 from pcljax import schedule as sched
-from pcljax.agent import agent_config, averages_actor, evaluated_actor, make_agent
+from pcljax.agent import acts_randomly, agent_config, averages_actor, evaluated_actor, make_agent
 from pcljax.boundary import episode_boundaries, goal_policy, where_tree
 from pcljax.config import TrainConfig
 from pcljax.config_fields import ConfigError
@@ -80,6 +80,8 @@ class Trainer:
         self.agent = make_agent(config, env)
         #: whether the agent states keep a moving average of the actor (evaluation's)
         self.average_actor = averages_actor(config)
+        #: whether policy actions may be replaced by random ones (`step.act`)
+        self.random_actions = acts_randomly(config)
         self.curriculum = make_curriculum(config, env)
         # learning starts after the random warm-up, once a batch can be drawn
         self.learning_starts = max(settings.warmup_steps, settings.batch_size)
@@ -197,8 +199,10 @@ class Trainer:
         runs = runs._replace(key=keys[:, 0])
         random_phase = env_steps < self.settings.warmup_steps
         runs = jax.vmap(
-            lambda run, key: step_run(self.env, self.agent, self.settings.warmup_action_repeat,
-                                      run, key, random_phase))(runs, keys[:, 1])
+            lambda run, key, agent_hp: step_run(
+                self.env, self.agent, self.settings.warmup_action_repeat, run, key,
+                random_phase, agent_hp if self.random_actions else None)
+        )(runs, keys[:, 1], hp[self.agent.name])
         env_steps = env_steps + E
         # outcomes are masked by `done`, so a step without a boundary reports zeros
         runs, episode = sched.branch(
