@@ -47,6 +47,9 @@ class GymGoalEnv(gym.Env):
 
     def __init__(self, name: str, seed: int = 0, **options):
         self.env = envs.make(name, **options)
+        if not self.env.end_at_success:  # gymnasium's `terminated` is the success flag
+            raise ValueError("a gymnasium env ends its episodes at success: "
+                             "end_at_success=false is not supported here")
         size = int(self.env.observation_size) + self.env.goal_size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.action_size,), np.float32)

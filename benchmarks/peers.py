@@ -245,8 +245,13 @@ def _gymnax_class():
 
 
 def gymnax_env(name: str = TASK, **options):
-    """Our goal env `name` (with `envs.make` options) as a gymnax environment."""
-    return _gymnax_class()(envs.make(name, **options))
+    """Our goal env `name` (with `envs.make` options) as a gymnax environment; its
+    `done` is the success flag, so episodes that run on after success are refused."""
+    env = envs.make(name, **options)
+    if not env.end_at_success:
+        raise ValueError("a gymnax env here ends its episodes at success: "
+                         "end_at_success=false is not supported")
+    return _gymnax_class()(env)
 
 
 def _no_evaluation(algo, ts, rng):

@@ -14,7 +14,8 @@ The goal lives in `state.info["goal"]`, never inside `state.obs`: an agent sees
 `set_goal` after looking at its first observation.
 
 Rewards (`reward`): "hold" pays `sparse_reward` on the step that completes the success
-hold (the default); "per_step" pays it on every step within tolerance (the paper's eq. 2);
+hold (the default; where episodes run on after success, on every step that keeps it);
+"per_step" pays it on every step within tolerance (the paper's eq. 2);
 "dense" is the task's own shaped reward (where it defines one, `dense_reward`). The
 episode ends on success under every reward, unless `end_at_success` is off: then it
 runs on to its time limit and counts as a success from its first success on (mrl's

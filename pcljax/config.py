@@ -113,6 +113,10 @@ class TrainConfig:
         require(self.eval_policy in ("deterministic", "exploring"),
                 f"eval_policy must be deterministic or exploring, got {self.eval_policy!r}")
         getattr(self, self.agent).check(self.agent, self.replay.capacity)
+        require(getattr(self, self.agent).go_explore_prob == 0
+                or self.env_options.get("end_at_success") is False,
+                f"{self.agent}.go_explore_prob has no effect while episodes end at success: "
+                "set env_options.end_at_success=false")
         self.replay.check(self.num_envs)
         self.pcl.check(self.replay.capacity)
         if self.curriculum == "mega":

@@ -71,7 +71,8 @@ def rollout(env: GoalEnv, act: Act, policy: Any, goals: jax.Array, key: jax.Arra
             [window[:, 1:], env.goal_distance(achieved, state.info["goal"])[:, None]], axis=1)
         closest = jnp.where(finished, closest, jnp.minimum(closest, jnp.max(window, axis=1)))
         position = jnp.where(finished[:, None], position, achieved)
-        finished = finished | (state.done > 0)
+        # an attempt ends at its first success also where training episodes run on
+        finished = finished | (state.done > 0) | (state.info["success"] > 0)
         return (state, succeeded, finished, position, window, closest), (
             position if record else None)
 

@@ -25,7 +25,7 @@ class ReplayState(NamedTuple):
     action: jax.Array  # [T, E, A]
     reward: jax.Array  # [T, E]
     next_obs: jax.Array  # [T, E, O]
-    terminal: jax.Array  # [T, E]   1 where the step ended the episode by success
+    terminal: jax.Array  # [T, E]   1 where the step succeeded (no bootstrap past it)
     goal: jax.Array  # [T, E, G]
     episode_id: jax.Array  # [T, E] int32
     step_in_episode: jax.Array  # [T, E] int32

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcljax.agent import acts_randomly, averages_actor
 from pcljax.config import TrainConfig
 from pcljax.config_fields import ConfigError
 from pcljax.config_files import apply_overrides, from_dict, to_dict, validate
@@ -115,8 +116,11 @@ def trial_config(base: TrainConfig, values: dict) -> TrainConfig:
 
 
 def shape_key(config: TrainConfig) -> str:
-    """What a compiled program depends on: the config without its traced values."""
+    """What a compiled program depends on: the config without its traced values, but
+    with the static choices that traced values make (an actor average kept, random
+    actions drawn)."""
     data = to_dict(config)
+    data["static choices"] = [averages_actor(config), acts_randomly(config)]
     for name in TRACED:
         *sections, key = name.split(".")
         node = data

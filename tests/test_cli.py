@@ -51,6 +51,8 @@ def refuse(runner, tmp_path, *args, match):
     (["--agent", "td3", "--set", "td3.go_explore_prob=-0.1"],
      "td3.go_explore_prob must be >= 0"),
     (["--set", "env_options.end_at_success=2"], "end_at_success must be true or false"),
+    (["--set", "sac.go_explore_prob=0.1"],
+     "sac.go_explore_prob has no effect while episodes end at success"),
     (["--agent", "td3", "--vary", "td3.actor_ema_rate=0.01,-1"],
      "vary combination td3.actor_ema_rate=-1.0: td3.actor_ema_rate must be in (0, 1]"),
     (["--set", "env_options.episode_length=5"], "shorter than the success hold"),

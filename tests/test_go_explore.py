@@ -96,23 +96,46 @@ def test_random_actions_come_at_their_probability(base, per_goal_step, goal_step
     if expected > 0.2:
         drawn = action[random]
         assert abs(drawn.mean()) < 0.02 and abs(drawn.var() - 1 / 3) < 0.02
-    warm, _ = act(env, FakeAgent(), 1, run, jax.random.PRNGKey(1), jnp.bool_(True), hp)
-    assert not np.any(np.asarray(warm) == 0.5)  # warm-up: the fresh uniform draws
+    # the warm-up's held actions, and the policy's where no coin fell, are those of a
+    # program without random actions: the coins draw from a stream of their own
+    warm, held = act(env, FakeAgent(), 1, run, jax.random.PRNGKey(1), jnp.bool_(True), hp)
+    plain_warm, plain_held = act(env, FakeAgent(), 1, run, jax.random.PRNGKey(1),
+                                 jnp.bool_(True), None)
+    np.testing.assert_array_equal(warm, held)
+    np.testing.assert_array_equal(warm, plain_warm)
+    np.testing.assert_array_equal(held, plain_held)
+    plain, _ = act(env, FakeAgent(), 1, run, jax.random.PRNGKey(1), jnp.bool_(False), None)
+    np.testing.assert_array_equal(action[~random], np.asarray(plain)[~random])
 
 
 def test_a_toy_maze_run_with_go_explore_trains_whole_episodes(tiny_overrides):
     """A short run with episodes that run on and both random-action probabilities
-    (traced, one of them varied): every episode lasts its 40 steps (10 end per 400-step
-    evaluation interval and run)."""
+    (traced, one of them varied), the tolerance so wide that every step succeeds: every
+    episode lasts its 40 steps (10 end per 400-step evaluation interval and run, where
+    episodes ending at success would end after one step) and counts as a success."""
     from pcljax.config_files import resolve
     from pcljax.runs import run_keys, stack_hyperparameters
     from pcljax.trainer import make_train
 
     config = resolve(env="toy_maze", overrides=tiny_overrides + [
         "env_options.layout=\"umaze_2\"", "env_options.end_at_success=false",
+        "env_options.success_tolerance=10",
         "sac.random_action_prob=0.1", "vary.sac.go_explore_prob=[0, 0.2]"], steps=800)
     trainer = make_train(config)
     _, metrics = jax.jit(trainer.train)(run_keys(config), stack_hyperparameters(config))
     metrics = jax.device_get(metrics)
     np.testing.assert_array_equal(metrics["episodes"], 10)
-    assert np.all(np.isfinite(metrics["train_success_rate"]))
+    np.testing.assert_array_equal(metrics["train_success_rate"], 1.0)
+
+
+def test_sweep_trials_that_draw_random_actions_get_a_program_of_their_own():
+    """The sweep batches trials by the compiled program they need: random actions (and
+    the actor's average) are static choices made from traced values, so a trial with
+    them does not share the program of one without."""
+    from pcljax.config_files import resolve
+    from pcljax.sweep import shape_key
+
+    plain = resolve(overrides=["sac.random_action_prob=0"])
+    assert shape_key(plain) == shape_key(resolve(overrides=["sac.learning_rate=0.0005"]))
+    assert shape_key(plain) != shape_key(resolve(overrides=["sac.random_action_prob=0.1"]))
+    assert shape_key(plain) != shape_key(resolve(overrides=["sac.actor_ema_rate=1"]))
