@@ -30,8 +30,9 @@ def act(env: GoalEnv, agent: Agent, warmup_action_repeat: int, run: RunState,
         return jnp.where(random_phase, held, policy_action), held
     # a stream of their own, so the policy's and the warm-up's draws stay as without them
     explore_key, coin_key = jax.random.split(jax.random.fold_in(key, 1))
-    explore = jax.random.uniform(coin_key, env.goal_steps(state.info).shape) < (
-        hp["random_action_prob"] + hp["go_explore_prob"] * env.goal_steps(state.info))
+    goal_steps = env.goal_steps(state.info)
+    explore = jax.random.uniform(coin_key, goal_steps.shape) < (
+        hp["random_action_prob"] + hp["go_explore_prob"] * goal_steps)
     uniform = jax.random.uniform(explore_key, policy_action.shape, minval=-1.0, maxval=1.0)
     behaviour = jnp.where(explore[:, None], uniform, policy_action)
     return jnp.where(random_phase, held, behaviour), held
