@@ -12,8 +12,9 @@ beside the paper's numbers.
 all evaluations, the best 3 of N seeds, the first step each seed reached 0.5, P(experiment
 > the uniform curriculum of its task) and P(PCL > each other curriculum of its task);
 per task, its experiments ranked by mean coverage with the intervals that exclude 0.5;
-and for PCL runs, how well the MDN's score told success from failure (`pcljax.stats`;
-the `stats` extra).
+with `--window STEP`, the mean coverage over the evaluations from STEP on and P(X >
+uniform) on it; and for PCL runs, how well the MDN's score told success from failure
+(`pcljax.stats`; the `stats` extra).
 
 Settings:
   paper     the packaged config as it is: the hyperparameters of exp_1 of the paper's
@@ -426,6 +427,48 @@ def stability_table(experiments: dict[str, Pooled], reps: int,
     return lines
 
 
+def window_table(experiments: dict[str, Pooled], start: int, reps: int) -> list[str]:
+    """Markdown: each experiment's mean coverage over its evaluations from env step
+    `start` on (the window a comparison was registered on), per seed and over seeds with
+    its 95% interval; then P(X > its task's uniform curriculum) on it, over the
+    evaluations from `start` that both reached."""
+    from pcljax import stats
+
+    def reached(steps: np.ndarray) -> np.ndarray:
+        return steps >= start
+
+    lines = [f"Mean coverage over the evaluations from {start // 1000}k env steps on:", "",
+             "| task | experiment | evaluations | up to step | per seed | mean [95% CI] |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for name, experiment in experiments.items():
+        inside = reached(experiment.steps)
+        if not inside.any():
+            lines.append(f"| {EXPERIMENTS[name]} | {name} | 0 | - | not reached | - |")
+            continue
+        means = experiment.coverage[inside].mean(axis=0)
+        lines.append(f"| {EXPERIMENTS[name]} | {name} | {int(inside.sum())} | "
+                     f"{int(experiment.steps[-1]) // 1000}k | "
+                     f"{' / '.join(f'{m:.3f}' for m in means)} | "
+                     f"{stats.aggregate(means, 'mean', reps)} |")
+    rows = []
+    for name in experiments:
+        if is_uniform(name) or uniform_of(name) not in experiments:
+            continue
+        baseline = uniform_of(name)
+        step, (x, y) = common_span(experiments[name], experiments[baseline])
+        inside = reached(experiments[name].steps[:len(x)])
+        estimate = (stats.probability_of_improvement(x[inside].mean(axis=0),
+                                                     y[inside].mean(axis=0), reps)
+                    if inside.any() else "not reached")
+        rows.append(f"| {EXPERIMENTS[name]} | {name} | {baseline} | {int(inside.sum())} | "
+                    f"{step // 1000}k | {estimate} |")
+    if rows:
+        lines += ["", "| task | experiment | vs | evaluations | up to step | P(experiment > "
+                  "uniform) [95% CI] on the mean coverage from "
+                  f"{start // 1000}k |", "| --- | --- | --- | --- | --- | --- |", *rows]
+    return lines
+
+
 def median_step(summary: CurveSummary) -> str:
     """The median first step at the summary's level, as `50k` or `never`."""
     median = summary.median_reach
@@ -524,10 +567,11 @@ def experiments_of(out: Path, setting: str) -> dict[str, Pooled]:
 
 
 def report(out: Path, figures: Path | None, intervals: bool = True,
-           reps: int | None = None) -> str:
+           reps: int | None = None, window: int | None = None) -> str:
     """Markdown tables (one set per setting) of the experiments under `out`, beside the
     paper's numbers: per seed, then (`intervals`, the stats extra) over seeds with 95%
-    intervals, P(improvement) and PCL's difficulty signal; coverage figures per task
+    intervals, P(improvement), the mean coverage from env step `window` on
+    (`window_table`; None: none) and PCL's difficulty signal; coverage figures per task
     group into `figures` (with `intervals`, IQM curves with bands too); `reps`
     bootstrap resamples per interval (None: `stats.REPS`)."""
     from pcljax import plots, stats
@@ -556,6 +600,8 @@ def report(out: Path, figures: Path | None, intervals: bool = True,
         several = {n: e for n, e in experiments.items() if len(e.seeds) >= 2}
         if intervals and several:
             lines += [*statistics_tables(several, reps or stats.REPS), ""]
+            if window is not None:
+                lines += [*window_table(several, window, reps or stats.REPS), ""]
             stability = stability_table(several, reps or stats.REPS)
             if stability:
                 lines += [*stability, ""]
@@ -601,7 +647,15 @@ def main() -> None:
     show.add_argument("--figures", type=Path, help="folder for the coverage figures")
     show.add_argument("--no-intervals", dest="intervals", action="store_false",
                       help="per-seed tables only (no rliable statistics)")
+    show.add_argument("--window", type=int, metavar="STEP",
+                      help="also the mean coverage over the evaluations from env step STEP "
+                      "on, and P(X > uniform) on it (a registered window)")
     args = parser.parse_args()
+    if args.command == "report" and args.window is not None:
+        if args.window < 0:
+            parser.error(f"--window must be an env step >= 0, got {args.window}")
+        if not args.intervals:
+            parser.error("--window is a table of intervals: drop --no-intervals")
     if args.command == "run" and args.parallel:
         run_parallel(args)
     elif args.command == "run":
@@ -611,7 +665,7 @@ def main() -> None:
         from pcljax.io import RunDirError
 
         try:
-            print(report(args.folder, args.figures, args.intervals))
+            print(report(args.folder, args.figures, args.intervals, window=args.window))
         except RunDirError as error:  # a malformed metrics line, named with its file
             parser.exit(2, f"experiments report: error: {error}\n")
 

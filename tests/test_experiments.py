@@ -199,3 +199,22 @@ def test_the_ranking_orders_a_task_by_mean_coverage_and_names_the_supported_diff
     few = experiments.report(tmp_path / "few", None, reps=REPS).split("ranked by")[1]
     assert "Of these 2 comparisons (2 of them not judged: fewer than 5 seeds a side)" in few
     assert few.rstrip().endswith("by chance): none.")
+
+
+def test_the_window_table_means_each_seed_from_the_window_on_and_compares_them(tmp_path):
+    pytest.importorskip("rliable")
+    uniform = [[0.9, 0.9], [0.1, 0.2], [0.3, 0.2], [0.2, 0.4]]
+    mega = [[0.0, 0.0], [0.5, 0.1], [0.7, 0.3]]  # one evaluation fewer than uniform
+    fake_run(tmp_path / "defaults" / "dc_motor-uniform", [0, 1], uniform)
+    fake_run(tmp_path / "defaults" / "dc_motor-mega", [0, 1], mega, curriculum="mega")
+    text = experiments.report(tmp_path, None, reps=REPS, window=10000)
+    table = text.split("from 10k env steps on")[1]
+    # uniform from 10k (evaluations 2-4): 0.2 / 0.267; MEGA (2-3): 0.6 / 0.2
+    assert "| dc_motor-uniform | 3 | 20k | 0.200 / 0.267 | 0.233 [" in table
+    assert "| dc_motor-mega | 2 | 15k | 0.600 / 0.200 | 0.400 [" in table
+    # the pair over the evaluations both reached (10k-15k): MEGA 0.6, 0.2 against
+    # uniform 0.2, 0.2 -> 1 + 0.5 + 1 + 0.5 of 4 pairs
+    assert "| dc_motor-mega | dc_motor-uniform | 2 | 15k | 0.750 [" in table
+    late = experiments.report(tmp_path, None, reps=REPS, window=50000)
+    assert "| dc_motor-mega | 0 | - | not reached | - |" in late
+    assert "| dc_motor-mega | dc_motor-uniform | 0 | 15k | not reached |" in late
