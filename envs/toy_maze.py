@@ -15,11 +15,17 @@ fraction r of the move is that of c + 0.999 r d (so, as in mrl, a diagonal move 
 crosses two lines within 0.001 of a cell's corner may slip past it). Moves are shorter
 than a cell, so a move crosses at most one line per axis; a loop of four sub-moves, each
 a few array lookups, reproduces mrl's recursion without branches or data-dependent
-lengths. Two guards keep float32 on mrl's float64 path (float64 reproduces mrl's
-recorded steps to 1e-15): the cell before a crossing is the start's cell along the
-crossing's axis (what c + 0.999 r d gives exactly, but not in float32 within ~1e-4 of
-the line), and a stopped point stays on the near side of the wall even where the
-repulsion is below float32's resolution.
+lengths. Guards keep float32 on mrl's float64 path (float64 reproduces mrl's recorded
+steps to 1e-15, float32 its moves into every corner from within float32's resolution
+of the lines to 1e-5): the cell before a crossing is found from the two axes'
+fractions (what c + 0.999 r d gives in exact arithmetic, but not in float32 within
+~1e-4 of a line), and a stopped point stays on the near side of every line it has not
+crossed, even where the repulsion is below float32's resolution. One departure: a move
+that meets a walled corner exactly (the same fraction on both axes) stops there, where
+mrl's point lands on the other line and may be rounded through the wall, out of the
+maze at 11 of its corners; in float64 such a tie has probability 0, in float32 it
+comes about once in 1e4 pushes into a corner. (Before these guards, float32 let trained
+agents out of the maze: docs/results.md.)
 
 The task (mrl's `PointMaze2D`): 50-step episodes; observation and achieved goal are
 the position (x, y); success when the distance to the goal is below 0.15; the start is
@@ -163,44 +169,70 @@ def parse_layout(drawing: Sequence[str]) -> MazeWalls:
     return MazeWalls(vertical, horizontal, free, starts, desired)
 
 
-def _wall_crossing(walls: jax.Array, c: jax.Array, d: jax.Array,
-                   axis: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Whether the move c -> c + d crosses a wall line across `axis` (0: a vertical
-    line, `walls` [W + 1, H]; 1: a horizontal one, [W, H + 1]), the fraction r of the
-    move where it crosses that axis' grid line (0 where it crosses none), and the line.
+class _Crossing(NamedTuple):
+    """Where a move crosses the grid line ahead of it along one axis."""
 
-    The cell before the crossing is mrl's round(c + 0.999 r d) on the other axis; on
-    this one it is the start's cell, which mrl's formula gives in exact arithmetic but
-    float32 does not where c is within ~1e-4 of the line (0.001 r d below its ulp)."""
-    other = 1 - axis
+    #: the start's cell on this axis
+    start: jax.Array
+    #: whether the move crosses a grid line on this axis
+    crosses: jax.Array
+    #: the fraction of the move where it does (0 where it does not)
+    r: jax.Array
+    #: that line's coordinate
+    line: jax.Array
+
+
+def _crossing(c: jax.Array, d: jax.Array, axis: int) -> _Crossing:
+    """The grid line the move c -> c + d crosses along `axis`, as mrl finds it (the
+    point's cell is round(c) and the move crosses where it changes)."""
     start = jnp.round(c[axis])
     crosses = jnp.round(c[axis] + d[axis]) != start
     line = start + jnp.sign(d[axis]) * 0.5
     r = jnp.where(crosses, (line - c[axis]) / jnp.where(crosses, d[axis], 1.0), 0.0)
-    beside = jnp.round(c[other] + 0.999 * r * d[other]).astype(jnp.int32)
-    index = start.astype(jnp.int32) + (d[axis] > 0).astype(jnp.int32)
+    return _Crossing(start, crosses, r, line)
+
+
+def _blocked(walls: jax.Array, own: _Crossing, other: _Crossing, d: jax.Array,
+             axis: int) -> jax.Array:
+    """Whether the crossing `own` along `axis` meets a wall of `walls` (0: the vertical
+    lines, [W + 1, H]; 1: the horizontal ones, [W, H + 1]): the wall on its line beside
+    the point's cell on the other axis just before, mrl's round(c + 0.999 r d). That cell
+    is the start's unless the other axis crossed its line within the first 0.999 r,
+    which decides it exactly where float32 would round c + 0.999 r d onto a line near a
+    corner and look up the wall of the wrong cell."""
+    beside = other.start + jnp.where(other.crosses & (other.r < 0.999 * own.r),
+                                     jnp.sign(d[1 - axis]), 0.0)
+    index = own.start.astype(jnp.int32) + (d[axis] > 0).astype(jnp.int32)
+    beside = beside.astype(jnp.int32)
     i, j = (index, beside) if axis == 0 else (beside, index)
-    wall = walls[jnp.clip(i, 0, walls.shape[0] - 1), jnp.clip(j, 0, walls.shape[1] - 1)]
-    return crosses & wall, r, line
+    return own.crosses & walls[jnp.clip(i, 0, walls.shape[0] - 1),
+                               jnp.clip(j, 0, walls.shape[1] - 1)]
 
 
 def _sub_move(walls: tuple[jax.Array, jax.Array], c: jax.Array, d: jax.Array,
               repulsion: jax.Array, last: jax.Array) -> tuple[jax.Array, jax.Array]:
     """One level of mrl's recursion: (where the point gets to, the move left over);
     at the `last` level a wall stops the point on itself, with nothing left."""
-    hit_x, r_x, line_x = _wall_crossing(walls[0], c, d, 0)
-    hit_y, r_y, line_y = _wall_crossing(walls[1], c, d, 1)
+    x, y = _crossing(c, d, 0), _crossing(c, d, 1)
+    hit_x, hit_y = _blocked(walls[0], x, y, d, 0), _blocked(walls[1], y, x, d, 1)
     # mrl sorts the hits by (r, direction name): at a tie "down" < "left" < "right" < "up"
-    first_x = hit_x & (~hit_y | (r_x < r_y) | ((r_x == r_y) & (d[1] > 0)))
-    r = jnp.where(first_x, r_x, r_y)
+    first_x = hit_x & (~hit_y | (x.r < y.r) | ((x.r == y.r) & (d[1] > 0)))
+    r = jnp.where(first_x, x.r, y.r)
     normal = jnp.where(first_x, jnp.array([1.0, 0.0], c.dtype), jnp.array([0.0, 1.0], c.dtype))
     repelled = c + (r * d - normal * jnp.sign(d) * repulsion)
-    # on the near side of the wall even where the repulsion is below float32's ulp
-    # (rounding could put the point on the line, whose cell is the one beyond)
-    line = jnp.stack([line_x, line_y])
+    # Each axis the point has not crossed a line on by r stays on the near side of
+    # it: the wall's axis even where the repulsion is below float32's ulp, and the other
+    # where c + r d rounds onto its line (from a line, round() may put the point in the
+    # cell beyond and the rest of the move carry it through a wall). Where the move
+    # meets a corner exactly (r the same on both axes) mrl's float64 point lands on the
+    # other line and may pass; that has probability 0 there but not in float32, so here
+    # the corner holds.
+    line = jnp.stack([x.line, y.line])
+    crossed = jnp.stack([x.crosses & (x.r < r), y.crosses & (y.r < r)])
     near = jnp.where(d > 0, jnp.minimum(repelled, jnp.nextafter(line, line - 1)),
                      jnp.maximum(repelled, jnp.nextafter(line, line + 1)))
-    stopped = jnp.where(last, c + r * d, jnp.where(normal > 0, near, repelled))
+    keep_near = (normal > 0) | (~crossed & (d != 0))
+    stopped = jnp.where(last, c + r * d, jnp.where(keep_near, near, repelled))
     left = jnp.where(last, 0.0, (1 - normal) * (1 - r) * d)
     hit = hit_x | hit_y
     return jnp.where(hit, stopped, c + d), jnp.where(hit, left, jnp.zeros_like(d))
@@ -330,8 +362,8 @@ class ToyMaze(GoalEnv):
         check = clearance * jnp.sign(shift)
 
         def blocked(point, d):
-            return (_wall_crossing(self._walls[0], point, d, 0)[0]
-                    | _wall_crossing(self._walls[1], point, d, 1)[0])
+            x, y = _crossing(point, d, 0), _crossing(point, d, 1)
+            return _blocked(self._walls[0], x, y, d, 0) | _blocked(self._walls[1], y, x, d, 1)
 
         return points[jnp.argmax(~jax.vmap(blocked)(points, check))]
 

@@ -49,6 +49,40 @@ def test_moves_are_mrls_given_its_repulsions_in_float64(name):
     np.testing.assert_allclose(np.asarray(moved), following, rtol=0, atol=1e-12)
 
 
+def moves_of(dtype, xy, delta, repulsion) -> np.ndarray:
+    """`move` on square_large of each row, computed in `dtype`."""
+    with jax.enable_x64(dtype == jnp.float64):
+        walls = tuple(jnp.asarray(w) for w in ToyMaze()._walls)
+        moved = jax.jit(jax.vmap(lambda *a: move(walls, *a)))(
+            *(jnp.asarray(a, dtype) for a in (xy, delta, repulsion)))
+        return np.asarray(moved).astype(np.float64)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_moves_into_corners_are_mrls_except_where_they_meet_one_exactly(dtype):
+    """Full diagonal moves into every corner from starts within float32's resolution of
+    its lines (recorded from mrl): where a move does not meet the corner exactly it
+    lands where mrl's did, in float64 and in float32 (whose rounding near a line once
+    looked up the wrong cell's wall and left points on lines, through walls and out of
+    the maze). Where it does meet it exactly, mrl's float64 point lands on a line and
+    rounding may carry it through (a measure-zero event there, but about one corner
+    push in 1e4 in float32, out of the maze at 11 corners): ours holds. (A move through
+    a corner point that meets no wall passes it by mrl's corner rule in both.)"""
+    xy, delta = REFERENCE["square_large/corner_xy"], REFERENCE["square_large/corner_delta"]
+    repulsion = np.nan_to_num(REFERENCE["square_large/corner_repulsions"])
+    theirs, tie = REFERENCE["square_large/corner_next"], REFERENCE["square_large/corner_tie"]
+    ours = moves_of(dtype, xy, delta, repulsion)
+    atol = 1e-12 if dtype == jnp.float64 else 1e-5
+    np.testing.assert_allclose(ours[~tie], theirs[~tie], rtol=0, atol=atol)
+    leaves = np.any((theirs < -0.5) | (theirs > 9.5), axis=1)
+    assert leaves[tie].sum() >= 10 and not leaves[~tie].any()  # mrl's tie leaks
+    assert np.all((ours > -0.5) & (ours < 9.5))
+    ours_cross = crossed_walls(ToyMaze(), xy[tie], ours[tie])
+    theirs_cross = crossed_walls(ToyMaze(), xy[tie], theirs[tie])
+    assert not (ours_cross & ~theirs_cross).any() and (theirs_cross & ~ours_cross).sum() >= 100
+    np.testing.assert_allclose(ours[tie][ours_cross], theirs[tie][ours_cross], rtol=0, atol=atol)
+
+
 @pytest.mark.parametrize("name", list(LAYOUTS))
 def test_env_steps_match_mrl_within_the_repulsion(name):
     """`ToyMaze.step` in float32 with its own repulsions, from each recorded position

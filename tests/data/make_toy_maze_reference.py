@@ -21,6 +21,13 @@ the one thing it takes from gym (`gym.utils.seeding.np_random`, a seeded
   met; `umaze_2`'s all start from `sample_start`;
 - `square_large/starts` and `square_large/desired` [1000, 2]: draws of `sample_start`
   and of `sample_goal(min_wall_dist=0.175)`, for the support of both distributions;
+- `square_large/corner_*`: full diagonal moves (0.95 in float32 on each axis) at every
+  grid corner of `square_large`, from starts `CORNER_OFFSETS` short of it on each axis
+  (float32 values, so that float32 and float64 moves start alike), where float32
+  rounding near a line matters: `corner_xy`, `corner_delta`, `corner_repulsions` (as
+  above) and `corner_next` [N, 2]; `corner_tie` [N] marks the moves that meet the
+  corner exactly (the same fraction of the move on both axes), where mrl's point lands
+  on a line;
 - `mrl_commit`, the commit of the clone.
 """
 
@@ -42,6 +49,8 @@ GOAL_CLEARANCE = 0.175
 MAX_REPULSIONS = 3
 #: `Maze.move`'s repulsion off a wall: rand() times this
 REPULSION = 0.01
+#: how far short of a corner the corner moves start, on each axis (every pair)
+CORNER_OFFSETS = (2.0**-21, 3 * 2.0**-20, 9 * 2.0**-21, 2.0**-18, 1e-3, 0.125)
 
 
 def git(mrl: Path, *args: str) -> str:
@@ -101,6 +110,43 @@ def episodes(maze, starts: list[tuple[float, float]], rng: np.random.Generator) 
             "repulsions": repulsions}
 
 
+def moves(maze, xy: np.ndarray, delta: np.ndarray) -> dict:
+    """Single moves through mrl's `Maze.move`, with the repulsions each drew."""
+    recorded = RecordedRandom(maze.np_random)
+    maze.np_random = recorded
+    following = np.zeros_like(xy)
+    repulsions = np.full((len(xy), MAX_REPULSIONS), np.nan)
+    for i in range(len(xy)):
+        recorded.drawn = []
+        following[i] = maze.move(tuple(xy[i]), tuple(delta[i]))
+        repulsions[i, :len(recorded.drawn)] = REPULSION * np.asarray(recorded.drawn)
+    maze.np_random = recorded.random
+    return {"next": following, "repulsions": repulsions}
+
+
+def corner_moves(width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(starts, moves, whether each meets its corner exactly) of full diagonal moves into
+    every grid corner of a width x height maze, from `CORNER_OFFSETS` short of it."""
+    step = float(np.float32(ACTION_RANGE))
+    starts, deltas = [], []
+    for cx in np.arange(width + 1) - 0.5:
+        for cy in np.arange(height + 1) - 0.5:
+            for sx in (-1.0, 1.0):
+                for sy in (-1.0, 1.0):
+                    for ox in CORNER_OFFSETS:
+                        for oy in CORNER_OFFSETS:
+                            starts.append((cx - sx * ox, cy - sy * oy))
+                            deltas.append((sx * step, sy * step))
+    xy = np.asarray(starts).astype(np.float32).astype(np.float64)
+    delta = np.asarray(deltas)
+    keep = np.all((xy > -0.5) & (xy < np.array([width, height]) - 0.5), axis=1)
+    xy, delta = xy[keep], delta[keep]
+    line = np.round(xy) + 0.5 * np.sign(delta)
+    r = (line - xy) / delta
+    crosses = np.round(xy + delta) != np.round(xy)
+    return xy, delta, crosses.all(axis=1) & (r[:, 0] == r[:, 1])
+
+
 def walls(maze) -> np.ndarray:
     """mrl's wall segments as rows (x0, x1, y0, y1), sorted."""
     return np.asarray(sorted(x + y for x, y in maze._walls), np.float64)
@@ -137,6 +183,11 @@ def main() -> None:
     data["square_large/starts"] = np.asarray([large.sample_start() for _ in range(1000)])
     data["square_large/desired"] = np.asarray(
         [large.sample_goal(min_wall_dist=GOAL_CLEARANCE) for _ in range(1000)])
+    xy, delta, tie = corner_moves(10, 10)
+    corner = moves(large, xy, delta)
+    data.update({"square_large/corner_xy": xy, "square_large/corner_delta": delta,
+                 "square_large/corner_repulsions": corner["repulsions"],
+                 "square_large/corner_next": corner["next"], "square_large/corner_tie": tie})
     np.savez_compressed(args.out, **data)
     steps = sum(data[f"{name}/actions"].shape[0] * STEPS for name in layouts)
     contacts = sum(int(np.isfinite(data[f"{name}/repulsions"][..., 0]).sum()) for name in layouts)
