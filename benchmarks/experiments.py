@@ -437,7 +437,8 @@ def window_table(experiments: dict[str, Pooled], start: int, reps: int) -> list[
     def reached(steps: np.ndarray) -> np.ndarray:
         return steps >= start
 
-    lines = [f"Mean coverage over the evaluations from {start // 1000}k env steps on:", "",
+    since = f"{start / 1000:g}k"
+    lines = [f"Mean coverage over the evaluations from {since} env steps on:", "",
              "| task | experiment | evaluations | up to step | per seed | mean [95% CI] |",
              "| --- | --- | --- | --- | --- | --- |"]
     for name, experiment in experiments.items():
@@ -464,8 +465,11 @@ def window_table(experiments: dict[str, Pooled], start: int, reps: int) -> list[
                     f"{step // 1000}k | {estimate} |")
     if rows:
         lines += ["", "| task | experiment | vs | evaluations | up to step | P(experiment > "
-                  "uniform) [95% CI] on the mean coverage from "
-                  f"{start // 1000}k |", "| --- | --- | --- | --- | --- | --- |", *rows]
+                  f"uniform) [95% CI] on the mean coverage from {since} |",
+                  "| --- | --- | --- | --- | --- | --- |", *rows]
+    else:
+        lines += ["", "No P(X > uniform): no experiment here has its task's uniform "
+                  "curriculum beside it with 2 or more seeds."]
     return lines
 
 
@@ -653,9 +657,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.command == "report" and args.window is not None:
         if args.window < 0:
-            parser.error(f"--window must be an env step >= 0, got {args.window}")
+            show.error(f"--window must be an env step >= 0, got {args.window}")
         if not args.intervals:
-            parser.error("--window is a table of intervals: drop --no-intervals")
+            show.error("--window is a table of intervals: drop --no-intervals")
     if args.command == "run" and args.parallel:
         run_parallel(args)
     elif args.command == "run":

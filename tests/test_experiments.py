@@ -218,3 +218,17 @@ def test_the_window_table_means_each_seed_from_the_window_on_and_compares_them(t
     late = experiments.report(tmp_path, None, reps=REPS, window=50000)
     assert "| dc_motor-mega | 0 | - | not reached | - |" in late
     assert "| dc_motor-mega | dc_motor-uniform | 0 | 15k | not reached |" in late
+    alone = tmp_path / "alone"
+    fake_run(alone / "defaults" / "dc_motor-mega", [0, 1], mega, curriculum="mega")
+    text = experiments.report(alone, None, reps=REPS, window=7500)
+    assert "from 7.5k env steps on" in text and "No P(X > uniform)" in text
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--window", "-1"], "--window must be an env step >= 0"),
+    (["--window", "10000", "--no-intervals"], "drop --no-intervals")])
+def test_the_window_is_refused_with_one_line(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.setattr("sys.argv", ["experiments", "report", str(tmp_path), *argv])
+    with pytest.raises(SystemExit) as stop:
+        experiments.main()
+    assert stop.value.code == 2 and message in capsys.readouterr().err
