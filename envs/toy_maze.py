@@ -16,16 +16,16 @@ crosses two lines within 0.001 of a cell's corner may slip past it). Moves are s
 than a cell, so a move crosses at most one line per axis; a loop of four sub-moves, each
 a few array lookups, reproduces mrl's recursion without branches or data-dependent
 lengths. Guards keep float32 on mrl's float64 path (float64 reproduces mrl's recorded
-steps to 1e-15, float32 its moves into every corner from within float32's resolution
-of the lines to 1e-5): the cell before a crossing is found from the two axes'
+steps to 1e-15, float32 its full 45-degree moves into every corner from within
+float32's resolution of the lines to 1e-5): the cell before a crossing is found from the two axes'
 fractions (what c + 0.999 r d gives in exact arithmetic, but not in float32 within
 ~1e-4 of a line), and a stopped point stays on the near side of every line it has not
 crossed, even where the repulsion is below float32's resolution. One departure: a move
 that meets a walled corner exactly (the same fraction on both axes) stops there, where
 mrl's point lands on the other line and may be rounded through the wall, out of the
-maze at 11 of its corners; in float64 such a tie has probability 0, in float32 it
-comes about once in 1e4 pushes into a corner. (Before these guards, float32 let trained
-agents out of the maze: docs/results.md.)
+maze at corners of its top and right walls; in float64 such a tie has probability 0,
+in float32 it comes up to about once in 1e4 pushes into a corner. (Before these
+guards, float32 let trained agents out of the maze: docs/results.md.)
 
 The task (mrl's `PointMaze2D`): 50-step episodes; observation and achieved goal are
 the position (x, y); success when the distance to the goal is below 0.15; the start is

@@ -65,8 +65,9 @@ def test_moves_into_corners_are_mrls_except_where_they_meet_one_exactly(dtype):
     lands where mrl's did, in float64 and in float32 (whose rounding near a line once
     looked up the wrong cell's wall and left points on lines, through walls and out of
     the maze). Where it does meet it exactly, mrl's float64 point lands on a line and
-    rounding may carry it through (a measure-zero event there, but about one corner
-    push in 1e4 in float32, out of the maze at 11 corners): ours holds. (A move through
+    rounding may carry it through (a measure-zero event there, but up to about one
+    corner push in 1e4 in float32, out of the maze at its top and right walls): ours
+    holds. (A move through
     a corner point that meets no wall passes it by mrl's corner rule in both.)"""
     xy, delta = REFERENCE["square_large/corner_xy"], REFERENCE["square_large/corner_delta"]
     repulsion = np.nan_to_num(REFERENCE["square_large/corner_repulsions"])
