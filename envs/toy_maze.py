@@ -17,8 +17,8 @@ than a cell, so a move crosses at most one line per axis; a loop of four sub-mov
 a few array lookups, reproduces mrl's recursion without branches or data-dependent
 lengths. Guards keep float32 on mrl's float64 path (float64 reproduces mrl's recorded
 steps to 1e-15, float32 its full 45-degree moves into every corner from within
-float32's resolution of the lines to 1e-5): the cell before a crossing is found from the two axes'
-fractions (what c + 0.999 r d gives in exact arithmetic, but not in float32 within
+float32's resolution of the lines to 1e-5): the cell before a crossing is found from
+the two axes' fractions (what c + 0.999 r d gives in exact arithmetic, but not in float32 within
 ~1e-4 of a line), and a stopped point stays on the near side of every line it has not
 crossed, even where the repulsion is below float32's resolution. One departure: a move
 that meets a walled corner exactly (the same fraction on both axes) stops there, where
@@ -209,12 +209,18 @@ def _blocked(walls: jax.Array, own: _Crossing, other: _Crossing, d: jax.Array,
                                jnp.clip(j, 0, walls.shape[1] - 1)]
 
 
+def _hits(walls: tuple[jax.Array, jax.Array], c: jax.Array,
+          d: jax.Array) -> tuple[_Crossing, _Crossing, jax.Array, jax.Array]:
+    """The move c -> c + d's crossings along x and y, and whether each meets a wall."""
+    x, y = _crossing(c, d, 0), _crossing(c, d, 1)
+    return x, y, _blocked(walls[0], x, y, d, 0), _blocked(walls[1], y, x, d, 1)
+
+
 def _sub_move(walls: tuple[jax.Array, jax.Array], c: jax.Array, d: jax.Array,
               repulsion: jax.Array, last: jax.Array) -> tuple[jax.Array, jax.Array]:
     """One level of mrl's recursion: (where the point gets to, the move left over);
     at the `last` level a wall stops the point on itself, with nothing left."""
-    x, y = _crossing(c, d, 0), _crossing(c, d, 1)
-    hit_x, hit_y = _blocked(walls[0], x, y, d, 0), _blocked(walls[1], y, x, d, 1)
+    x, y, hit_x, hit_y = _hits(walls, c, d)
     # mrl sorts the hits by (r, direction name): at a tie "down" < "left" < "right" < "up"
     first_x = hit_x & (~hit_y | (x.r < y.r) | ((x.r == y.r) & (d[1] > 0)))
     r = jnp.where(first_x, x.r, y.r)
@@ -362,8 +368,8 @@ class ToyMaze(GoalEnv):
         check = clearance * jnp.sign(shift)
 
         def blocked(point, d):
-            x, y = _crossing(point, d, 0), _crossing(point, d, 1)
-            return _blocked(self._walls[0], x, y, d, 0) | _blocked(self._walls[1], y, x, d, 1)
+            _, _, hit_x, hit_y = _hits(self._walls, point, d)
+            return hit_x | hit_y
 
         return points[jnp.argmax(~jax.vmap(blocked)(points, check))]
 

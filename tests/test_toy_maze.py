@@ -43,16 +43,14 @@ def test_moves_are_mrls_given_its_repulsions_in_float64(name):
     """Every recorded step, from mrl's position with its action and the repulsions it
     drew, lands where mrl's did (float64, mrl's precision)."""
     xy, action, repulsion, following, _ = steps_of(name)
-    with jax.enable_x64(True):
-        walls = tuple(jnp.asarray(w) for w in ToyMaze(name)._walls)
-        moved = jax.jit(jax.vmap(lambda *a: move(walls, *a)))(xy, action, repulsion)
-    np.testing.assert_allclose(np.asarray(moved), following, rtol=0, atol=1e-12)
+    moved = moves_of(name, jnp.float64, xy, action, repulsion)
+    np.testing.assert_allclose(moved, following, rtol=0, atol=1e-12)
 
 
-def moves_of(dtype, xy, delta, repulsion) -> np.ndarray:
-    """`move` on square_large of each row, computed in `dtype`."""
+def moves_of(name: str, dtype, xy, delta, repulsion) -> np.ndarray:
+    """`move` of each row on layout `name`, computed in `dtype`."""
     with jax.enable_x64(dtype == jnp.float64):
-        walls = tuple(jnp.asarray(w) for w in ToyMaze()._walls)
+        walls = tuple(jnp.asarray(w) for w in ToyMaze(name)._walls)
         moved = jax.jit(jax.vmap(lambda *a: move(walls, *a)))(
             *(jnp.asarray(a, dtype) for a in (xy, delta, repulsion)))
         return np.asarray(moved).astype(np.float64)
@@ -67,12 +65,12 @@ def test_moves_into_corners_are_mrls_except_where_they_meet_one_exactly(dtype):
     the maze). Where it does meet it exactly, mrl's float64 point lands on a line and
     rounding may carry it through (a measure-zero event there, but up to about one
     corner push in 1e4 in float32, out of the maze at its top and right walls): ours
-    holds. (A move through
-    a corner point that meets no wall passes it by mrl's corner rule in both.)"""
+    holds. (A move through a corner point that meets no wall passes it by mrl's corner
+    rule in both.)"""
     xy, delta = REFERENCE["square_large/corner_xy"], REFERENCE["square_large/corner_delta"]
     repulsion = np.nan_to_num(REFERENCE["square_large/corner_repulsions"])
     theirs, tie = REFERENCE["square_large/corner_next"], REFERENCE["square_large/corner_tie"]
-    ours = moves_of(dtype, xy, delta, repulsion)
+    ours = moves_of("square_large", dtype, xy, delta, repulsion)
     atol = 1e-12 if dtype == jnp.float64 else 1e-5
     np.testing.assert_allclose(ours[~tie], theirs[~tie], rtol=0, atol=atol)
     leaves = np.any((theirs < -0.5) | (theirs > 9.5), axis=1)
