@@ -34,9 +34,11 @@ the one thing it takes from gym (`gym.utils.seeding.np_random`, a seeded
 from __future__ import annotations
 
 import argparse
+import contextlib
 import subprocess
 import sys
 import types
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -88,39 +90,50 @@ class RecordedRandom:
     def __getattr__(self, name):
         return getattr(self.random, name)
 
+    def move(self, maze, xy, delta, repulsions: np.ndarray) -> tuple[float, float]:
+        """mrl's `maze.move` of `xy` by `delta`, the repulsions it drew written into
+        `repulsions` [MAX_REPULSIONS] (left as they are past the walls it met)."""
+        self.drawn = []
+        following = maze.move(tuple(xy), tuple(delta))
+        repulsions[:len(self.drawn)] = REPULSION * np.asarray(self.drawn)
+        return following
+
+
+@contextlib.contextmanager
+def recording(maze) -> Iterator[RecordedRandom]:
+    """mrl's maze with its random state recorded (`RecordedRandom`) meanwhile."""
+    recorded = RecordedRandom(maze.np_random)
+    maze.np_random = recorded
+    try:
+        yield recorded
+    finally:
+        maze.np_random = recorded.random
+
 
 def episodes(maze, starts: list[tuple[float, float]], rng: np.random.Generator) -> dict:
     """Random-action episodes from `starts` through mrl's `Maze.move`."""
-    recorded = RecordedRandom(maze.np_random)
-    maze.np_random = recorded
     actions = rng.uniform(-ACTION_RANGE, ACTION_RANGE, (len(starts), STEPS, 2))
     positions = np.zeros((len(starts), STEPS + 1, 2))
     repulsions = np.full((len(starts), STEPS, MAX_REPULSIONS), np.nan)
     goals = np.zeros((len(starts), 2))
-    for e, start in enumerate(starts):
-        goals[e] = maze.sample_goal(min_wall_dist=GOAL_CLEARANCE)
-        positions[e, 0] = xy = start
-        for t in range(STEPS):
-            recorded.drawn = []
-            xy = maze.move(tuple(xy), tuple(actions[e, t]))
-            positions[e, t + 1] = xy
-            repulsions[e, t, :len(recorded.drawn)] = REPULSION * np.asarray(recorded.drawn)
-    maze.np_random = recorded.random
+    with recording(maze) as recorded:
+        for e, start in enumerate(starts):
+            goals[e] = maze.sample_goal(min_wall_dist=GOAL_CLEARANCE)
+            positions[e, 0] = xy = start
+            for t in range(STEPS):
+                positions[e, t + 1] = xy = recorded.move(maze, xy, actions[e, t],
+                                                         repulsions[e, t])
     return {"actions": actions, "positions": positions, "goals": goals,
             "repulsions": repulsions}
 
 
 def moves(maze, xy: np.ndarray, delta: np.ndarray) -> dict:
     """Single moves through mrl's `Maze.move`, with the repulsions each drew."""
-    recorded = RecordedRandom(maze.np_random)
-    maze.np_random = recorded
     following = np.zeros_like(xy)
     repulsions = np.full((len(xy), MAX_REPULSIONS), np.nan)
-    for i in range(len(xy)):
-        recorded.drawn = []
-        following[i] = maze.move(tuple(xy[i]), tuple(delta[i]))
-        repulsions[i, :len(recorded.drawn)] = REPULSION * np.asarray(recorded.drawn)
-    maze.np_random = recorded.random
+    with recording(maze) as recorded:
+        for i in range(len(xy)):
+            following[i] = recorded.move(maze, xy[i], delta[i], repulsions[i])
     return {"next": following, "repulsions": repulsions}
 
 
