@@ -434,15 +434,12 @@ def window_table(experiments: dict[str, Pooled], start: int, reps: int) -> list[
     evaluations from `start` that both reached."""
     from pcljax import stats
 
-    def reached(steps: np.ndarray) -> np.ndarray:
-        return steps >= start
-
     since = f"{start / 1000:g}k"
     lines = [f"Mean coverage over the evaluations from {since} env steps on:", "",
              "| task | experiment | evaluations | up to step | per seed | mean [95% CI] |",
              "| --- | --- | --- | --- | --- | --- |"]
     for name, experiment in experiments.items():
-        inside = reached(experiment.steps)
+        inside = experiment.steps >= start
         if not inside.any():
             lines.append(f"| {EXPERIMENTS[name]} | {name} | 0 | - | not reached | - |")
             continue
@@ -457,7 +454,7 @@ def window_table(experiments: dict[str, Pooled], start: int, reps: int) -> list[
             continue
         baseline = uniform_of(name)
         step, (x, y) = common_span(experiments[name], experiments[baseline])
-        inside = reached(experiments[name].steps[:len(x)])
+        inside = experiments[name].steps[:len(x)] >= start
         estimate = (stats.probability_of_improvement(x[inside].mean(axis=0),
                                                      y[inside].mean(axis=0), reps)
                     if inside.any() else "not reached")
