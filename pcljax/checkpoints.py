@@ -32,7 +32,7 @@ from pcljax.io import CHECKPOINT_DIR, RunDirError, WriteError, package_version
 CHECKPOINTS_KEPT = 2
 #: what orbax names a checkpoint folder while it is being written
 PARTIAL_CHECKPOINT = ".orbax-checkpoint-tmp"
-#: how long a failed checkpoint write's leftovers are removed for (writes in flight end)
+#: how long the reads and writes still in flight after a failed one are waited for
 PARTIAL_SETTLE_SECONDS = 0.5
 
 
@@ -96,6 +96,20 @@ def remove_partial_checkpoints(path: Path) -> list[str]:
     return [tmp.name for tmp in partial]
 
 
+def _end_failed_io(partial_of: Path | None = None) -> None:
+    """After a failed orbax read or write, inside `_orbax_quiet`: wait while the reads
+    and writes still in flight end (removing the partial checkpoints of run folder
+    `partial_of`, which the writes may create again), then collect their tasks, whose
+    collection asyncio logs. The failure's traceback holds those tasks: call this once
+    it is gone (outside its `except` block, the error not kept)."""
+    deadline = time.monotonic() + PARTIAL_SETTLE_SECONDS
+    while time.monotonic() < deadline:
+        if partial_of is not None:
+            remove_partial_checkpoints(partial_of)
+        time.sleep(0.05)
+    gc.collect()
+
+
 def save_checkpoint(path: Path, state: Any, step: int) -> None:
     """Write the full training state at env step `step` under `path/checkpoints/<step>`.
 
@@ -122,18 +136,12 @@ def save_checkpoint(path: Path, state: Any, step: int) -> None:
                     force=True)
             return
         except Exception as error:
-            failure = error
-            # the writes still in flight may create files again: remove until they end
-            deadline = time.monotonic() + PARTIAL_SETTLE_SECONDS
-            while time.monotonic() < deadline:
-                remove_partial_checkpoints(path)
-                time.sleep(0.05)
-            gc.collect()  # the failed write tasks, whose collection asyncio logs
-    reason = _os_reason(failure)
-    if reason is None:
-        raise failure
+            reason = _os_reason(error)
+            if reason is None:
+                raise
+        _end_failed_io(partial_of=path)
     raise WriteError(f"cannot write checkpoint {step} in {path / CHECKPOINT_DIR}: "
-                     f"{reason}") from None
+                     f"{reason}")
 
 
 def latest_checkpoint(path: Path) -> int | None:
@@ -158,19 +166,25 @@ def load_checkpoint(path: Path, template: Any, step: int | None = None) -> tuple
     target = {str(i): jax.ShapeDtypeStruct(np.shape(t), t.dtype) for i, t in enumerate(raw)
               if math.prod(np.shape(t))}
     mismatch = RunDirError(f"checkpoint {step} in {path} does not match this configuration")
-    try:
-        with _manager(path) as manager:
-            meta = manager.restore(step, args=ocp.args.Composite(
-                meta=ocp.args.JsonRestore())).meta
-            if meta.get("shapes") != [list(np.shape(t)) for t in raw]:
-                raise mismatch
-            restored = manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(target))).state
-    except RunDirError:
-        raise
-    except Exception as error:  # orbax/tensorstore raise many kinds on damaged files
+    unreadable = None  # the name of the error a damaged checkpoint raised
+    with _orbax_quiet():
+        try:
+            with _manager(path) as manager:
+                meta = manager.restore(step, args=ocp.args.Composite(
+                    meta=ocp.args.JsonRestore())).meta
+                if meta.get("shapes") != [list(np.shape(t)) for t in raw]:
+                    raise mismatch
+                restored = manager.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(target))).state
+        except RunDirError:
+            raise
+        except Exception as error:  # orbax/tensorstore raise many kinds on damaged files
+            unreadable = type(error).__name__
+        if unreadable is not None:
+            _end_failed_io()
+    if unreadable is not None:
         raise RunDirError(f"checkpoint {step} in {path} is unreadable or corrupt "
-                          f"({type(error).__name__})") from None
+                          f"({unreadable})")
     arrays = [restored[str(i)] if str(i) in target else np.zeros(np.shape(t), t.dtype)
               for i, t in enumerate(raw)]
     if any(np.shape(a) != np.shape(t) for a, t in zip(arrays, raw, strict=True)):
@@ -208,8 +222,7 @@ def load_newest_checkpoint(path: Path, template: Any, at_most: int | None = None
         rotated = False
         for step in steps:
             try:
-                with _orbax_quiet():
-                    state, step = load_checkpoint(path, template, step)
+                state, step = load_checkpoint(path, template, step)
             except RunDirError as error:
                 if (path / CHECKPOINT_DIR / str(step)).is_dir():
                     skipped.append((step, str(error)))

@@ -30,9 +30,6 @@ from pcljax import runner as host
 from pcljax.cli import app
 from pcljax.trainer import make_train
 
-#: orbax's threads, after a failed write or a corrupt read, leave an event loop closed
-#: under them (harmless: the failure itself is what each test checks)
-pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 #: metric fields that are timings, not results
 TIMINGS = ("env_steps_per_s", "chunk_seconds")
 
@@ -126,10 +123,7 @@ def test_a_torn_line_and_a_corrupt_newest_checkpoint(runner, finished, tmp_path)
     lines = (out / io.METRICS_FILE).read_text().splitlines(keepends=True)
     (out / io.METRICS_FILE).write_text("".join(lines) + lines[2][:25])
     newest = out / io.CHECKPOINT_DIR / "1200"
-    damaged = [f for f in newest.rglob("*") if f.is_file() and "ocdbt" in str(f)
-               and f.stat().st_size > 64]
-    for file in damaged:
-        file.write_bytes(b"\0" * file.stat().st_size)
+    damaged = zero_checkpoint_files(newest)
     result = resume(runner, out)
     assert result.exit_code == 0, result.output
     assert f"{out / io.METRICS_FILE} line 4 was cut short" in result.stderr
@@ -139,6 +133,32 @@ def test_a_torn_line_and_a_corrupt_newest_checkpoint(runner, finished, tmp_path)
     assert checkpoints(out) == ["1200", "1200.corrupt", "800"]
     assert all((out / io.CHECKPOINT_DIR / "1200.corrupt" / f.relative_to(newest)).exists()
                for f in damaged)
+
+
+def zero_checkpoint_files(checkpoint: Path) -> list[Path]:
+    """Overwrite the data files of one checkpoint folder with zeros; return them."""
+    damaged = [f for f in checkpoint.rglob("*") if f.is_file() and "ocdbt" in str(f)
+               and f.stat().st_size > 64]
+    for file in damaged:
+        file.write_bytes(b"\0" * file.stat().st_size)
+    return damaged
+
+
+def test_no_checkpoint_restores_one_line(finished, tmp_path):
+    """In a process of its own: one line, and none of the `Event loop is closed`
+    tracebacks that orbax's reader threads print when their loop has gone (before,
+    several, around the line)."""
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    config = json.loads((out / io.CONFIG_FILE).read_text())
+    (out / io.CONFIG_FILE).write_text(json.dumps({**config, "steps": 1600}))
+    for step in checkpoints(out):
+        zero_checkpoint_files(out / io.CHECKPOINT_DIR / step)
+    result = pcljax("train", "--resume", str(out), "--no-progress", "--no-tensorboard")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip() == error_line(result.stderr), result.stderr
+    assert error_line(result.stderr).startswith(
+        f"pcljax: error: checkpoint 1200 in {out} is unreadable or corrupt"), result.stderr
 
 
 def test_readers_report_a_torn_line_and_refuse_a_malformed_one(runner, finished, tmp_path):
