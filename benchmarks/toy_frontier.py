@@ -4,9 +4,12 @@ A goal's distance is the length, in cells, of the maze's path from the start cel
 the goal's cell (breadth-first over the open edges of the layout); the far cell (9, 9)
 of `square_large` lies 22 cells from the origin. Per run and evaluation record, the
 90th percentile of the distances of the goals its episodes pursued (`chosen_goals` of
-`metrics.jsonl`) says where the curriculum's frontier is:
+`metrics.jsonl`) says where the curriculum's frontier is. A curriculum that proposes
+goals it has never seen reached (PCL's candidates from the goal box) may pursue far goals
+and fail them: `--reached` counts only the goals of episodes that succeeded, from the
+outcomes a curriculum that scores its goals records beside them (`goal_outcomes`):
 
-    python -m benchmarks.toy_frontier RUN_FOLDER [RUN_FOLDER ...] [--every 25]
+    python -m benchmarks.toy_frontier RUN_FOLDER [RUN_FOLDER ...] [--every 25] [--reached]
 """
 
 from __future__ import annotations
@@ -41,16 +44,29 @@ def path_distances(layout: str) -> np.ndarray:
     return distance
 
 
-def frontier(run: str, distance: np.ndarray, quantile: float = 90.0
+def reached_mask(record: dict, run_index: int, episodes: int) -> np.ndarray:
+    """Which of a record's `episodes` chosen goals of run `run_index` were reached, from
+    its `goal_outcomes` (success in the last column): all False where the record does
+    not give one outcome per chosen goal (before PCL's warm-up ends, or another
+    curriculum)."""
+    outcomes = (record.get("goal_outcomes") or [])[run_index:run_index + 1]
+    rows = np.asarray(outcomes[0], float).reshape(-1, 3) if outcomes else np.zeros((0, 3))
+    return rows[:, 2] > 0 if len(rows) == episodes else np.zeros(episodes, bool)
+
+
+def frontier(run: str, distance: np.ndarray, quantile: float = 90.0, reached: bool = False
              ) -> list[tuple[int, list[float]]]:
-    """(step, per run the `quantile` percentile of its chosen goals' path distances)."""
+    """(step, per run the `quantile` percentile of its chosen goals' path distances; with
+    `reached`, of those its episodes reached (`reached_mask`); nan where there are none)."""
     width, height = distance.shape
     rows = []
     for record in io.read_metrics(run):
         per_run = []
-        for goals in record["chosen_goals"]:
+        for k, goals in enumerate(record["chosen_goals"]):
             cells = np.round(np.asarray(goals, float).reshape(-1, 2)).astype(int)
             cells = np.clip(cells, 0, [width - 1, height - 1])
+            if reached:
+                cells = cells[reached_mask(record, k, len(cells))]
             per_run.append(float(np.percentile(distance[cells[:, 0], cells[:, 1]], quantile))
                            if len(cells) else float("nan"))
         rows.append((record["step"], per_run))
@@ -62,13 +78,21 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", help="run folders of toy-maze trainings")
     parser.add_argument("--layout", default="square_large", choices=sorted(LAYOUTS))
     parser.add_argument("--every", type=int, default=25, help="print every N-th record")
+    parser.add_argument("--reached", action="store_true",
+                        help="only the goals of episodes that succeeded (runs of curricula "
+                             "that record goal_outcomes: PCL)")
     args = parser.parse_args()
     if args.every < 1:
         parser.error(f"--every must be >= 1, got {args.every}")
+    if args.reached:
+        for run in args.runs:
+            if not any("goal_outcomes" in record for record in io.read_metrics(run)):
+                parser.error(f"{run} records no episode outcomes (goal_outcomes): "
+                             "--reached needs a curriculum that scores its goals (PCL)")
     distance = path_distances(args.layout)
     print(f"the farthest cell lies {distance.max()} cells from the start")
     for run in args.runs:
-        rows = frontier(run, distance)
+        rows = frontier(run, distance, reached=args.reached)
         print(run)
         for step, per_run in rows[::args.every] + rows[-1:]:
             print(f"  {step:>8}  {' '.join(f'{d:4.0f}' for d in per_run)}")
