@@ -81,6 +81,14 @@ def chosen_goals(summary: dict) -> list[list]:
     return [goals[:, k][mask[:, k]].round(5).tolist() for k in range(goals.shape[1])]
 
 
+def chosen_success(summary: dict) -> list[list[int]]:
+    """Per run, whether the episode of each of its `chosen_goals` succeeded (1) or not
+    (0), in their order: how far a curriculum's reached goals lie, for any curriculum."""
+    success = np.asarray(summary["ended_success"])  # [I, K, E]
+    mask = np.asarray(summary["chosen_mask"])
+    return [success[:, k][mask[:, k]].astype(int).tolist() for k in range(success.shape[1])]
+
+
 def goal_outcomes(summary: dict) -> list[list] | None:
     """Per run, [score, quantile, success] of every episode that ended in the chunk whose
     goal the curriculum's model chose (PCL after its warm-up; None for a curriculum
@@ -113,6 +121,7 @@ def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict
             "closest": io.to_jsonable(np.asarray(evaluation["closest"]).astype(float)
                                       .round(_CLOSEST_DIGITS))}
     record["chosen_goals"] = chosen_goals(summary)
+    record["chosen_success"] = chosen_success(summary)
     outcomes = goal_outcomes(summary)
     if outcomes is not None:
         record["goal_outcomes"] = outcomes
@@ -140,7 +149,8 @@ def scalars(record: dict) -> dict[str, float]:
            for name in ("coverage", "heldout_success") if name in record
            for run, value in enumerate(record[name]) if value is not None}
     for name, value in record.items():
-        if name not in ("step", "chosen_goals", "goal_outcomes", "evaluation"):
+        if name not in ("step", "chosen_goals", "chosen_success", "goal_outcomes",
+                        "evaluation"):
             values = np.asarray(value if value is not None else np.nan, dtype=float)
             finite = values[np.isfinite(values)]
             if finite.size:

@@ -206,6 +206,10 @@ def test_short_run_writes_config_metrics_checkpoint(runner, tmp_path, tiny_overr
     for r in records:
         assert len(r["coverage"]) == 4 and r["env_steps_per_s"] > 0
         assert len(r["chosen_goals"]) == 4
+        # one outcome per chosen goal, which the training success rate counts too
+        assert [len(s) for s in r["chosen_success"]] == [len(g) for g in r["chosen_goals"]]
+        assert [np.mean(s) for s in r["chosen_success"]] == pytest.approx(
+            r["train_success_rate"])
     from pcljax.plots import coverage_groups
 
     groups = coverage_groups(out)
