@@ -7,7 +7,8 @@ of `square_large` lies 22 cells from the origin. Per run and evaluation record, 
 `metrics.jsonl`) says where the curriculum's frontier is. A curriculum that proposes
 goals it has never seen reached (PCL's candidates from the goal box, `box`) may pursue
 far goals and fail them: `--reached` counts only the goals of episodes that succeeded
-(`chosen_success`; in run folders written before it, PCL's `goal_outcomes`):
+(`chosen_success`, recorded since pcljax pairs each ended episode's goal with its
+outcome):
 
     python -m benchmarks.toy_frontier RUN_FOLDER [RUN_FOLDER ...] [--every 25] [--reached]
 """
@@ -44,22 +45,11 @@ def path_distances(layout: str) -> np.ndarray:
     return distance
 
 
-#: the record fields that say whether each chosen goal's episode succeeded
-OUTCOME_FIELDS = ("chosen_success", "goal_outcomes")
-
-
 def reached_mask(record: dict, run_index: int, episodes: int) -> np.ndarray:
-    """Which of a record's `episodes` chosen goals of run `run_index` were reached: from
-    `chosen_success`, or in older records from PCL's `goal_outcomes` (success in the
-    last column); all False where the record gives no outcome for each chosen goal
-    (PCL's `goal_outcomes` before its warm-up ends)."""
-    if "chosen_success" in record:
-        success = np.asarray(record["chosen_success"][run_index], float)
-    else:
-        outcomes = (record.get("goal_outcomes") or [])[run_index:run_index + 1]
-        success = np.asarray(outcomes[0], float).reshape(-1, 3)[:, 2] if outcomes else []
-    return (np.asarray(success) > 0 if len(success) == episodes
-            else np.zeros(episodes, bool))
+    """Which of a record's `episodes` chosen goals of run `run_index` were reached
+    (`chosen_success`); all False where the record gives no outcome for each."""
+    success = np.asarray(record.get("chosen_success", [[]] * (run_index + 1))[run_index])
+    return success > 0 if len(success) == episodes else np.zeros(episodes, bool)
 
 
 def frontier(run: str, distance: np.ndarray, quantile: float = 90.0, reached: bool = False
@@ -93,10 +83,9 @@ def main() -> None:
         parser.error(f"--every must be >= 1, got {args.every}")
     if args.reached:
         for run in args.runs:
-            if not any(field in record for record in io.read_metrics(run)
-                       for field in OUTCOME_FIELDS):
-                parser.error(f"{run} records no episode outcomes (chosen_success, or "
-                             "goal_outcomes of PCL): written before pcljax recorded them")
+            if not any("chosen_success" in record for record in io.read_metrics(run)):
+                parser.error(f"{run} records no episode outcomes (chosen_success): "
+                             "written before pcljax recorded them")
     distance = path_distances(args.layout)
     print(f"the farthest cell lies {distance.max()} cells from the start")
     for run in args.runs:

@@ -82,7 +82,9 @@ def episode_boundaries(env: GoalEnv, agent: Agent, curriculum: Curriculum, runs:
                        keys: jax.Array, hp: dict) -> tuple[Any, dict]:
     """For every run of `runs` (a `RunState` with a leading run axis; `keys` one per
     run): the outcomes of finished episodes recorded, those envs reset with new goals.
-    Returns the runs and the episode records (masked by "done")."""
+    Returns the runs and the episode records (masked by "done"): each ended episode's
+    success, return, goal and diagnostics (`ended_goal`), and the curriculum's
+    diagnostics of the goals chosen for the episodes that follow (`curriculum`)."""
     done = runs.env_state.done > 0  # [K, E]
     success = env.episode_success(runs.env_state.info) > 0
     K, E = done.shape
@@ -111,7 +113,8 @@ def episode_boundaries(env: GoalEnv, agent: Agent, curriculum: Curriculum, runs:
         cur, prepared, choose_keys, done, hp)
     fresh = jax.vmap(jax.vmap(env.set_goal))(fresh, goals)
     episode = {"done": done, "success": success, "return": runs.episode_return,
-               "goal": goals, "curriculum": info, "ended_goal": runs.goal_diagnostics}
+               "goal": runs.env_state.info["goal"], "curriculum": info,
+               "ended_goal": runs.goal_diagnostics}
     runs = runs._replace(
         env_state=where_tree(done, fresh, runs.env_state),
         curriculum=cur,

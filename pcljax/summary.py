@@ -66,7 +66,8 @@ def summarise(trace: dict, evaluations: dict[str, Episodes], curriculum: str,
     if evaluation is not None:  # per episode (goal-major), for the per-goal reports
         summary["evaluation"] = {"success": evaluation.success,
                                  "closest": evaluation.closest}
-    summary["chosen_goals"] = episode["goal"]  # [I, K, E, G], valid where done
+    # the goals of the episodes that ended, beside their success: [I, K, E, G] where done
+    summary["chosen_goals"] = episode["goal"]
     summary["chosen_mask"] = episode["done"]
     # each finished episode's outcome beside the diagnostics its goal was chosen with
     summary["ended_goal"] = episode["ended_goal"]  # {name: [I, K, E]}, valid where done
@@ -75,7 +76,8 @@ def summarise(trace: dict, evaluations: dict[str, Episodes], curriculum: str,
 
 
 def chosen_goals(summary: dict) -> list[list]:
-    """Per run, the goals chosen at episode starts during the chunk."""
+    """Per run, the goals of the episodes that ended during the chunk (each chosen at
+    its episode's start), in the order of `chosen_success` and `goal_outcomes`."""
     goals = np.asarray(summary["chosen_goals"])  # [I, K, E, G]
     mask = np.asarray(summary["chosen_mask"])  # [I, K, E]
     return [goals[:, k][mask[:, k]].round(5).tolist() for k in range(goals.shape[1])]

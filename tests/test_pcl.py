@@ -256,8 +256,9 @@ def test_batched_boundary_matches_proposing_env_by_env(tiny_overrides):
             cur, goal, info = choose(cur, prepared, choose_keys[e], run_hp)
             np.testing.assert_allclose(np.asarray(after.env_state.obs[k, e]),
                                        np.asarray(fresh.obs), rtol=1e-6)
-            np.testing.assert_allclose(np.asarray(episode["goal"][k, e]), np.asarray(goal),
-                                       rtol=1e-5)
+            # the record holds the goal of the episode that ended, not the new one
+            np.testing.assert_array_equal(np.asarray(episode["goal"][k, e]),
+                                          np.asarray(runs.env_state.info["goal"][k, e]))
             np.testing.assert_allclose(np.asarray(after.env_state.info["goal"][k, e]),
                                        np.asarray(goal), rtol=1e-5)
             for name, value in info.items():

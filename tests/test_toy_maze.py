@@ -255,10 +255,9 @@ def test_path_distances_follow_the_open_edges(tmp_path):
 
 def test_the_reached_frontier_counts_the_goals_of_successful_episodes(tmp_path, capsys,
                                                                      monkeypatch):
-    """`--reached`: only the goals whose episode succeeded (`chosen_success`, or in older
-    records goal_outcomes' last column); nan where the outcomes do not match the chosen
-    goals one to one; a run that records no outcomes is refused with exit 2 and one
-    line."""
+    """`--reached`: only the goals whose episode succeeded (`chosen_success`); nan where
+    the outcomes do not match the chosen goals one to one; a run that records no
+    outcomes is refused with exit 2 and one line."""
     from benchmarks import toy_frontier
 
     umaze = toy_frontier.path_distances("umaze_2")
@@ -266,17 +265,12 @@ def test_the_reached_frontier_counts_the_goals_of_successful_episodes(tmp_path, 
     scored.mkdir()
     (scored / "metrics.jsonl").write_text(
         '{"step": 10000, "chosen_goals": [[[0.1, 0.2], [0.0, 2.1], [2.0, 0.1]], [[2, 2]]],'
-        ' "goal_outcomes": [[[0.1, 0.5, 0.0], [0.2, 0.6, 1.0], [0.3, 0.7, 1.0]], []]}\n')
+        ' "chosen_success": [[0, 1, 1], []]}\n')
     [(_, per_run)] = toy_frontier.frontier(str(scored), umaze, reached=True)
     assert per_run[0] == pytest.approx(np.percentile([6, 2], 90))  # cells 0,2 and 2,0
     assert np.isnan(per_run[1])  # no outcome for its one goal
     [(_, chosen)] = toy_frontier.frontier(str(scored), umaze)
     assert chosen == [pytest.approx(np.percentile([0, 6, 2], 90)), 4.0]
-    (scored / "metrics.jsonl").write_text(  # today's field, beside PCL's outcomes
-        '{"step": 10000, "chosen_goals": [[[0.1, 0.2], [0.0, 2.1]], [[2, 2]]],'
-        ' "chosen_success": [[1, 0], [1]], "goal_outcomes": [[[0.1, 0.5, 0.0]], []]}\n')
-    [(_, per_run)] = toy_frontier.frontier(str(scored), umaze, reached=True)
-    assert per_run == [0.0, 4.0]
     unscored = tmp_path / "unscored"
     unscored.mkdir()
     (unscored / "metrics.jsonl").write_text('{"step": 10000, "chosen_goals": [[[0, 0]]]}\n')
@@ -285,5 +279,5 @@ def test_the_reached_frontier_counts_the_goals_of_successful_episodes(tmp_path, 
         toy_frontier.main()
     assert stop.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
-        f"toy_frontier: error: {unscored} records no episode outcomes (chosen_success, "
-        "or goal_outcomes of PCL): written before pcljax recorded them")
+        f"toy_frontier: error: {unscored} records no episode outcomes (chosen_success): "
+        "written before pcljax recorded them")
