@@ -7,8 +7,8 @@ of `square_large` lies 22 cells from the origin. Per run and evaluation record, 
 `metrics.jsonl`) says where the curriculum's frontier is. A curriculum that proposes
 goals it has never seen reached (PCL's candidates from the goal box, `box`) may pursue
 far goals and fail them: `--reached` counts only the goals of episodes that succeeded
-(`chosen_success`, recorded since pcljax pairs each ended episode's goal with its
-outcome):
+(`chosen_success`; trust it in folders written since 5f5639a, where each ended
+episode's goal is recorded beside its outcome, not the next episode's):
 
     python -m benchmarks.toy_frontier RUN_FOLDER [RUN_FOLDER ...] [--every 25] [--reached]
 """
@@ -48,7 +48,8 @@ def path_distances(layout: str) -> np.ndarray:
 def reached_mask(record: dict, run_index: int, episodes: int) -> np.ndarray:
     """Which of a record's `episodes` chosen goals of run `run_index` were reached
     (`chosen_success`); all False where the record gives no outcome for each."""
-    success = np.asarray(record.get("chosen_success", [[]] * (run_index + 1))[run_index])
+    runs = record.get("chosen_success") or []
+    success = np.asarray(runs[run_index] if run_index < len(runs) else [])
     return success > 0 if len(success) == episodes else np.zeros(episodes, bool)
 
 

@@ -137,7 +137,8 @@ def save_checkpoint(path: Path, state: Any, step: int) -> None:
             return
         except Exception as error:
             reason = _os_reason(error)
-            if reason is None:
+            if reason is None:  # not the file system's: shown whole, no partial kept
+                remove_partial_checkpoints(path)
                 raise
         _end_failed_io(partial_of=path)
     raise WriteError(f"cannot write checkpoint {step} in {path / CHECKPOINT_DIR}: "

@@ -139,8 +139,8 @@ def plot_interval_curves(groups: list[tuple[str, np.ndarray, np.ndarray]],
 
 
 def chosen_goals(run: Path) -> np.ndarray:
-    """Every goal chosen at an episode start over the run folder, all its runs (seeds
-    and `vary` combinations) pooled: [N, G]."""
+    """The goals of every episode that ended over the run folder (each chosen at its
+    episode's start), all its runs (seeds and `vary` combinations) pooled: [N, G]."""
     goals = [g for r in io.read_metrics(run) for seed in r["chosen_goals"] for g in seed]
     return np.asarray(goals, dtype=float)
 

@@ -77,7 +77,8 @@ def summarise(trace: dict, evaluations: dict[str, Episodes], curriculum: str,
 
 def chosen_goals(summary: dict) -> list[list]:
     """Per run, the goals of the episodes that ended during the chunk (each chosen at
-    its episode's start), in the order of `chosen_success` and `goal_outcomes`."""
+    its episode's start), in the order of `chosen_success` (`goal_outcomes` keeps those
+    of them whose goal a model chose, in the same order)."""
     goals = np.asarray(summary["chosen_goals"])  # [I, K, E, G]
     mask = np.asarray(summary["chosen_mask"])  # [I, K, E]
     return [goals[:, k][mask[:, k]].round(5).tolist() for k in range(goals.shape[1])]

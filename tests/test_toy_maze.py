@@ -257,7 +257,7 @@ def test_the_reached_frontier_counts_the_goals_of_successful_episodes(tmp_path, 
                                                                      monkeypatch):
     """`--reached`: only the goals whose episode succeeded (`chosen_success`); nan where
     the outcomes do not match the chosen goals one to one; a run that records no
-    outcomes is refused with exit 2 and one line."""
+    outcomes is refused with exit 2, the error its last line."""
     from benchmarks import toy_frontier
 
     umaze = toy_frontier.path_distances("umaze_2")
@@ -271,6 +271,10 @@ def test_the_reached_frontier_counts_the_goals_of_successful_episodes(tmp_path, 
     assert np.isnan(per_run[1])  # no outcome for its one goal
     [(_, chosen)] = toy_frontier.frontier(str(scored), umaze)
     assert chosen == [pytest.approx(np.percentile([0, 6, 2], 90)), 4.0]
+    monkeypatch.setattr("sys.argv", ["toy_frontier", str(scored), "--reached", "--layout",
+                                     "umaze_2"])
+    toy_frontier.main()
+    assert capsys.readouterr().out.splitlines()[-1].split() == ["10000", "6", "nan"]
     unscored = tmp_path / "unscored"
     unscored.mkdir()
     (unscored / "metrics.jsonl").write_text('{"step": 10000, "chosen_goals": [[[0, 0]]]}\n')
