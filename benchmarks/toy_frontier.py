@@ -53,13 +53,14 @@ def reached_mask(record: dict, run_index: int, episodes: int) -> np.ndarray:
     return success > 0 if len(success) == episodes else np.zeros(episodes, bool)
 
 
-def frontier(run: str, distance: np.ndarray, quantile: float = 90.0, reached: bool = False
-             ) -> list[tuple[int, list[float]]]:
+def frontier(run: str | list[dict], distance: np.ndarray, quantile: float = 90.0,
+             reached: bool = False) -> list[tuple[int, list[float]]]:
     """(step, per run the `quantile` percentile of its chosen goals' path distances; with
-    `reached`, of those its episodes reached (`reached_mask`); nan where there are none)."""
+    `reached`, of those its episodes reached (`reached_mask`); nan where there are none)
+    of a run folder or of its records already read."""
     width, height = distance.shape
     rows = []
-    for record in io.read_metrics(run):
+    for record in io.read_metrics(run) if isinstance(run, str) else run:
         per_run = []
         for k, goals in enumerate(record["chosen_goals"]):
             cells = np.round(np.asarray(goals, float).reshape(-1, 2)).astype(int)
@@ -82,15 +83,15 @@ def main() -> None:
     args = parser.parse_args()
     if args.every < 1:
         parser.error(f"--every must be >= 1, got {args.every}")
-    if args.reached:
-        for run in args.runs:
-            if not any("chosen_success" in record for record in io.read_metrics(run)):
-                parser.error(f"{run} records no episode outcomes (chosen_success): "
-                             "written before pcljax recorded them")
+    records = {run: list(io.read_metrics(run)) for run in args.runs}
+    for run, run_records in records.items():
+        if args.reached and not any("chosen_success" in r for r in run_records):
+            parser.error(f"{run} records no episode outcomes (chosen_success): "
+                         "written before pcljax recorded them")
     distance = path_distances(args.layout)
     print(f"the farthest cell lies {distance.max()} cells from the start")
-    for run in args.runs:
-        rows = frontier(run, distance, reached=args.reached)
+    for run, run_records in records.items():
+        rows = frontier(run_records, distance, reached=args.reached)
         print(run)
         for step, per_run in rows[::args.every] + rows[-1:]:
             print(f"  {step:>8}  {' '.join(f'{d:4.0f}' for d in per_run)}")

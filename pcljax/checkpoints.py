@@ -183,9 +183,8 @@ def load_checkpoint(path: Path, template: Any, step: int | None = None) -> tuple
             unreadable = type(error).__name__
         if unreadable is not None:
             _end_failed_io()
-    if unreadable is not None:
-        raise RunDirError(f"checkpoint {step} in {path} is unreadable or corrupt "
-                          f"({unreadable})")
+            raise RunDirError(f"checkpoint {step} in {path} is unreadable or corrupt "
+                              f"({unreadable})")
     arrays = [restored[str(i)] if str(i) in target else np.zeros(np.shape(t), t.dtype)
               for i, t in enumerate(raw)]
     if any(np.shape(a) != np.shape(t) for a, t in zip(arrays, raw, strict=True)):

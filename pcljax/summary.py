@@ -75,21 +75,26 @@ def summarise(trace: dict, evaluations: dict[str, Episodes], curriculum: str,
     return summary
 
 
+def _per_run(values: Any, mask: Any) -> list[np.ndarray]:
+    """Per run k, the entries of `values` [I, K, E, ...] where `mask` [I, K, E] holds,
+    iteration-major then env: the order of every per-episode list of a record."""
+    values, mask = np.asarray(values), np.asarray(mask)
+    return [values[:, k][mask[:, k]] for k in range(mask.shape[1])]
+
+
 def chosen_goals(summary: dict) -> list[list]:
     """Per run, the goals of the episodes that ended during the chunk (each chosen at
     its episode's start), in the order of `chosen_success` (`goal_outcomes` keeps those
     of them whose goal a model chose, in the same order)."""
-    goals = np.asarray(summary["chosen_goals"])  # [I, K, E, G]
-    mask = np.asarray(summary["chosen_mask"])  # [I, K, E]
-    return [goals[:, k][mask[:, k]].round(5).tolist() for k in range(goals.shape[1])]
+    return [goals.round(5).tolist()
+            for goals in _per_run(summary["chosen_goals"], summary["chosen_mask"])]
 
 
 def chosen_success(summary: dict) -> list[list[int]]:
     """Per run, whether the episode of each of its `chosen_goals` succeeded (1) or not
     (0), in their order: how far a curriculum's reached goals lie, for any curriculum."""
-    success = np.asarray(summary["ended_success"])  # [I, K, E]
-    mask = np.asarray(summary["chosen_mask"])
-    return [success[:, k][mask[:, k]].astype(int).tolist() for k in range(success.shape[1])]
+    return [success.astype(int).tolist()
+            for success in _per_run(summary["ended_success"], summary["chosen_mask"])]
 
 
 def goal_outcomes(summary: dict) -> list[list] | None:
@@ -101,12 +106,11 @@ def goal_outcomes(summary: dict) -> list[list] | None:
         return None
     score = np.asarray(ended["chosen_score"])  # [I, K, E]
     quantile = np.asarray(ended["chosen_quantile"])
-    success = np.asarray(summary["ended_success"])
     valid = np.asarray(summary["chosen_mask"]) & np.isfinite(score)
-    return [np.stack([score[:, k][valid[:, k]].astype(float).round(7),
-                      quantile[:, k][valid[:, k]].astype(float).round(4),
-                      success[:, k][valid[:, k]].astype(float)], axis=1).tolist()
-            for k in range(score.shape[1])]
+    return [np.stack([s.astype(float).round(7), q.astype(float).round(4),
+                      ok.astype(float)], axis=1).tolist()
+            for s, q, ok in zip(_per_run(score, valid), _per_run(quantile, valid),
+                                _per_run(summary["ended_success"], valid), strict=True)]
 
 
 def metrics_record(summary: dict, step: int, seconds: float, steps: int) -> dict:
